@@ -14,16 +14,23 @@ $(VENV)/third-party/.canopen: $(VENV)/.installed
 		"canopen==$$($(PY) -c 'import canopen; print(canopen.__version__)')"
 	touch $@
 
-.PHONY: install demo test test-socketcan bench report comparison faults
+.PHONY: install demo demo-live test test-fast test-socketcan bench report comparison faults
 install: $(VENV)/.installed $(VENV)/third-party/.canopen
 
 demo: $(VENV)/.installed
 	$(VENV)/bin/ssmp sil --duration 30 --out out/demo
 
+demo-live: $(VENV)/.installed
+	bash examples/live_demo.sh
+
 test: $(VENV)/.installed $(VENV)/third-party/.canopen
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check .
 	$(PY) -m pytest
+
+# The unit tests only (no buses, processes, real time or long runs): seconds.
+test-fast: $(VENV)/.installed
+	$(PY) -m pytest -m "not slow"
 
 # The SocketCAN tests on a real vcan0: natively if the kernel has CAN, else in a QEMU VM.
 test-socketcan: $(VENV)/.installed

@@ -13,7 +13,7 @@ Set-up (`start_up`, blocking, before the control loop, bounded by
    target torque 0x6071, TPDO1 (0x180 + node) = statusword 0x6041 + position actual 0x6064
    + torque actual 0x6077, TPDO2 (0x280 + node) = velocity actual 0x606C, all
    synchronous (transmission type 1: applied / sampled at every SYNC), RPDO deadline
-   0x1401:5; every other PDO disabled (RPDO1's predefined COB-ID 0x201 is SSMP_LocVelocity);
+   0x1401:5; every other PDO disabled;
 5. statusword by SDO, NMT start, and every node's heartbeat reporting OPERATIONAL.
 
 Loss of the controller (CiA 301 / 402): where the EDS has the objects, each drive's
@@ -63,9 +63,17 @@ from canopen.pdo import PdoMap
 from canopen.profiles.p402 import OperationMode, State402
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
+from ssmp_ctrl.core.controller import WheelTorques
 from ssmp_ctrl.params import Config
 
-from .base import DriveStartupError, MotorDriver, Sender, WheelTorques
+from .base import (
+    DriveStartupError,
+    MotorDriver,
+    NodeReport,
+    PeriodMeter,
+    Probe,
+    Sender,
+)
 
 CST = OperationMode.CYCLIC_SYNCHRONOUS_TORQUE  # 10
 OE = "OPERATION ENABLED"
@@ -124,6 +132,27 @@ def next_controlword(state: str | None, last_cw: int) -> int:
         return CW_DISABLE_VOLTAGE
     nxt = State402.next_state_indirect(state)
     return State402.TRANSITIONTABLE.get((state, nxt), CW_DISABLE_VOLTAGE)
+
+
+# CiA 301's predefined connection set: function code base → name (+ node ID).
+COB_BASES = {
+    0x080: "EMCY",
+    **{0x180 + 0x100 * k: f"TPDO{k + 1}" for k in range(4)},
+    **{0x200 + 0x100 * k: f"RPDO{k + 1}" for k in range(4)},
+    0x580: "SDO server→client",
+    0x600: "SDO client→server",
+    0x700: "heartbeat (NMT error control)",
+}
+
+
+def address_space(cfg: Config) -> dict[int, str]:
+    """CAN ID → its CANopen use for the configured nodes: NMT 0x000, SYNC 0x080, and per
+    node EMCY, TPDO1–4, RPDO1–4, both SDO channels and the heartbeat (CiA 301)."""
+    ids = {0x000: "CANopen NMT", SYNC_ID: "CANopen SYNC"}
+    for n in cfg.drives.node_ids:
+        for base, name in COB_BASES.items():
+            ids[base + n] = f"CANopen node {n} {name}"
+    return ids
 
 
 @dataclass(frozen=True)
@@ -203,9 +232,16 @@ class Cia402Driver(MotorDriver):
             )
         self.network = canopen.Network(bus)  # type: ignore[arg-type]  # sends via the TxTap
         eds = c.eds or str(eds_path())
+        try:
+            ods = [canopen.import_od(eds, nid) for nid in d.node_ids]
+        except Exception as exc:  # canopen's parsers raise their own (OSError, KeyError…)
+            why = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+            raise DriveStartupError(
+                f"drives.cia402.eds = {eds!r}: cannot read the EDS: {why}"
+            ) from None
         self.drives: list[_Drive] = []
         for i, nid in enumerate(d.node_ids):
-            node = canopen.RemoteNode(nid, canopen.import_od(eds, nid))
+            node = canopen.RemoteNode(nid, ods[i])
             node.sdo.RESPONSE_TIMEOUT = c.sdo_timeout_s
             self.network.add_node(node)
             node.nmt.add_heartbeat_callback(lambda st, i=i: self._on_heartbeat(i, st))
@@ -666,3 +702,109 @@ class _SetupLog(can.Listener):
     def on_message_received(self, msg: can.Message) -> None:
         if msg.arbitration_id not in self.echo_ids and not msg.is_error_frame:
             self.log.rx(msg)
+
+
+class Cia402Probe(Probe):
+    """Listens to each node's heartbeat (NMT state, period) and EMCY, and reads by SDO
+    upload the device type 0x1000, the identity 0x1018, the error register 0x1001, the
+    error code 0x603F and the statusword 0x6041 (its CiA 402 state). Never an NMT command,
+    never a download: nothing is started or enabled."""
+
+    def __init__(self, cfg: Config):
+        c = cfg.drives.cia402
+        self.node_ids = cfg.drives.node_ids
+        self.network = canopen.Network()
+        eds = c.eds or str(eds_path())
+        self.nodes: list[canopen.RemoteNode] = []
+        self._nmt: list[int | None] = [None] * 4
+        self._period = [PeriodMeter() for _ in range(4)]
+        for i, nid in enumerate(self.node_ids):
+            node = canopen.RemoteNode(nid, canopen.import_od(eds, nid))
+            node.sdo.RESPONSE_TIMEOUT = c.sdo_timeout_s
+            self.network.add_node(node)
+            node.nmt.add_heartbeat_callback(lambda st, i=i: self._nmt.__setitem__(i, st))
+            self.nodes.append(node)
+        self._hb_ids = {0x700 + n: i for i, n in enumerate(self.node_ids)}
+        self._ids = {0x080 + n for n in self.node_ids} | {0x580 + n for n in self.node_ids}
+        self._ids |= set(self._hb_ids)
+        self._read: list[dict[str, int]] = [{} for _ in range(4)]
+        self._failed: list[str | None] = [None] * 4
+
+    def handle(self, msg: can.Message) -> bool:
+        cid = msg.arbitration_id
+        if cid not in self._ids or msg.is_remote_frame or msg.is_extended_id:
+            return False
+        if cid in self._hb_ids:
+            if len(msg.data) != 1:
+                return True
+            self._period[self._hb_ids[cid]].seen(msg.timestamp)
+        elif len(msg.data) != 8:
+            return True
+        self.network.notify(cid, msg.data, msg.timestamp)
+        return True
+
+    def ask(self, bus: Sender, timeout_s: float) -> None:
+        self.network.bus = bus  # type: ignore[assignment]  # canopen sends through it
+        objects = {
+            "device_type": (0x1000, None), "error_register": (0x1001, None),
+            "vendor": (0x1018, 1), "product": (0x1018, 2), "revision": (0x1018, 3),
+            "error_code": (0x603F, None), "statusword": (0x6041, None),
+        }  # fmt: skip
+        for i, node in enumerate(self.nodes):
+            od = node.object_dictionary
+            for name, (index, sub) in objects.items():
+                if index not in od:
+                    continue
+                try:
+                    var = node.sdo[index] if sub is None else node.sdo[index][sub]
+                    self._read[i][name] = int(var.raw)
+                except SdoAbortedError:
+                    continue  # the drive has no such object
+                except SdoCommunicationError as exc:
+                    self._failed[i] = f"SDO upload 0x{index:04X}: {exc}"
+                    break
+
+    def reports(self) -> list[NodeReport]:
+        out = []
+        for i, nid in enumerate(self.node_ids):
+            r, got, nmt = NodeReport(i, nid), self._read[i], self._nmt[i]
+            r.heartbeat_period_s = self._period[i].period_s
+            r.answered = bool(got) or nmt is not None
+            states = []
+            if nmt is not None:
+                states.append(f"NMT {NMT_STATES.get(nmt, nmt)}")
+            if "statusword" in got:
+                states.append(f"{state_name(got['statusword'])} (0x{got['statusword']:04X})")
+            r.state = ", ".join(states) or None
+            if "device_type" in got:
+                dt = got["device_type"]
+                r.identity = f"device type 0x{dt:08X}" + (
+                    " (CiA 402 drive)" if dt & 0xFFFF == 402 else f" (profile {dt & 0xFFFF})"
+                )
+                if "vendor" in got:
+                    r.identity += (
+                        f", vendor 0x{got['vendor']:08X} product 0x{got.get('product', 0):08X}"
+                        f" revision 0x{got.get('revision', 0):08X}"
+                    )
+            errors = [f"EMCY {e}" for e in self.nodes[i].emcy.active]
+            if got.get("error_register"):
+                errors.append(f"error register 0x{got['error_register']:02X}")
+            if got.get("error_code"):
+                errors.append(f"error code 0x{got['error_code']:04X}")
+            r.errors = "; ".join(errors) or None
+            if not r.answered:
+                r.problem = "no heartbeat, no SDO answer" + (
+                    f" ({self._failed[i]})" if self._failed[i] else ""
+                )
+            elif "device_type" not in got:
+                r.problem = self._failed[i] or "device type 0x1000 not read"
+            elif got["device_type"] & 0xFFFF != 402:
+                r.problem = "not a CiA 402 drive"
+            elif nmt is None:
+                r.problem = "no heartbeat (0x1017 producer heartbeat time 0?)"
+            elif r.errors:
+                r.problem = r.errors
+            elif state_name(got.get("statusword", 0)) in FAULT_STATES:
+                r.problem = f"in {state_name(got['statusword'])}"
+            out.append(r)
+        return out

@@ -31,7 +31,10 @@ targets and the rewriting kinds (range, drive-fault) know the generic drives' fr
 (dbc/ssmp.dbc) and, with drives.driver = odrive, the axes' (hil_sim.odrive_axis: a
 wheel's Heartbeat, Get_Encoder_Estimates and Get_Torques; ``silent``: everything the
 axis sends; ``range`` rewrites Vel_Estimate, ``drive-fault`` the Heartbeat's error and
-state); for other drive protocols target their frames by ``0xID``.
+state), with cia402 the drives' (hil_sim.cia402_drive: a wheel's TPDO1 + TPDO2;
+``silent``: everything the drive sends; ``range`` rewrites the velocity actual 0x606C,
+``drive-fault`` the statusword, without a code); for other drive protocols target their
+frames by ``0xID``.
 """
 
 from __future__ import annotations
@@ -52,6 +55,7 @@ from ssmp_ctrl.protocol.frames import DriveFault, DriveState, SsmpProtocol
 PLANT, CONTROLLER = "plant", "controller"
 TARGETS = ("all", "fb", "loc", "w1", "w2", "w3", "w4")
 ESTOP_PERIOD_S = 0.01  # real-time: SSMP_EStop repeated this often while active
+MAX_FAULT_S = 86_400.0  # START and DURATION: within a day (a run is at most an hour)
 REORDER_HOLD_S = 0.005  # real-time: a frame held for reordering is sent after this at most
 
 
@@ -228,8 +232,8 @@ def _seconds(text: str, what: str, fail: Callable[[str], FaultSpecError]) -> flo
         v = float(text)
     except ValueError:
         raise fail(f"{what} must be seconds (got {text.strip()!r})") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise fail(f"{what} must be a finite number of seconds >= 0 (got {text.strip()})")
+    if not (math.isfinite(v) and 0 <= v <= MAX_FAULT_S):
+        raise fail(f"{what} must be seconds, 0 to {MAX_FAULT_S:g} (got {text.strip()})")
     return v
 
 
@@ -238,8 +242,9 @@ def _number(text: str, kind: Kind, fail: Callable[[str], FaultSpecError]) -> flo
         v = float(text)
     except ValueError:
         raise fail(f"expected {kind.number.upper()} (a number), got {text!r}") from None  # type: ignore[union-attr]
-    above = v == int(v) and v >= kind.low if kind.integer else v > kind.low
-    ok = math.isfinite(v) and v <= kind.high and above
+    finite = math.isfinite(v)
+    above = finite and (v == int(v) and v >= kind.low if kind.integer else v > kind.low)
+    ok = finite and v <= kind.high and above
     if not ok:
         low = f">= {kind.low:g}" if kind.integer else f"> {kind.low:g}"
         high = "" if math.isinf(kind.high) else f" and <= {kind.high:g}"
@@ -326,6 +331,10 @@ class FaultInjector:
 
             self._wheel_ids, self._silent_ids = fault_frame_ids(cfg)
             drive_ids = frozenset(n << 5 | c for n in cfg.drives.node_ids for c in range(32))
+        elif cfg.drives.driver == "cia402":  # the drives' own frames (hil_sim.cia402_drive)
+            from .cia402_drive import fault_frame_ids as cia402_frame_ids
+
+            self._wheel_ids, self._silent_ids, drive_ids = cia402_frame_ids(cfg)
         self._loc_ids = {p.loc_pose.frame_id, p.loc_velocity.frame_id}
         self._sync_id, self._sim_step_id = p.sync.frame_id, p.sim_step.frame_id
         self._own = frozenset(c.frame_id for c in p.codecs) | drive_ids
@@ -547,6 +556,10 @@ class FaultInjector:
 
             value = s.value if s.value is not None else float(DriveFault.INTERNAL)
             return rewrite_for_fault(msg, s.kind, value, self.cfg)
+        if self.cfg.drives.driver == "cia402":
+            from .cia402_drive import rewrite_for_fault as cia402_rewrite
+
+            return cia402_rewrite(msg, s.kind, float(s.value or 0.0), self.cfg)
         codec = self.protocol.codec(msg.arbitration_id)
         if codec is None or codec not in self.protocol.feedback or len(msg.data) != codec.length:
             return None
@@ -667,14 +680,16 @@ class FaultInjector:
 
     def _send_controller(self, msg: can.Message, timeout: float | None) -> None:
         t = self._ctrl_time()
-        for f in self._faults:
-            if f.on and f.spec.kind == "ctrl-send-error" and (f.left > 0 or f.spec.duration_s):
-                f.left -= 1
-                self._hit(f, t)
-                raise can.CanOperationError("injected send error (hil_sim.faults)")
-        self._raw_send(msg, timeout)
-        if msg.arbitration_id == self._sync_id and not msg.is_extended_id:
-            self._on_sync(msg)  # after SYNC c the controller is in cycle c + 1
+        try:
+            for f in self._faults:
+                if f.on and f.spec.kind == "ctrl-send-error" and (f.left > 0 or f.spec.duration_s):
+                    f.left -= 1
+                    self._hit(f, t)
+                    raise can.CanOperationError("injected send error (hil_sim.faults)")
+            self._raw_send(msg, timeout)
+        finally:  # after SYNC c the controller is in cycle c + 1, whether it got out or not
+            if msg.arbitration_id == self._sync_id and not msg.is_extended_id:
+                self._on_sync(msg)
 
     def _recv_controller(self, timeout: float | None) -> can.Message | None:
         t = self._ctrl_time()

@@ -33,6 +33,7 @@ emulation answers; SSMP_Sync is answered with localization and SSMP_SimStep as e
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pickle
 import select
@@ -49,7 +50,8 @@ import can
 
 from ssmp_ctrl.core.kinematic import wrap_angle
 from ssmp_ctrl.core.model import side_torques
-from ssmp_ctrl.params import Config
+from ssmp_ctrl.errors import ConfigError
+from ssmp_ctrl.params import DRIVERS, Config
 from ssmp_ctrl.protocol.frames import (
     ControllerState,
     DriveFault,
@@ -79,8 +81,13 @@ STOP_STATES = frozenset({ControllerState.STOPPED, ControllerState.FAULT, Control
 
 
 def make_emulation(node: PlantNode) -> DriveEmulation | None:
-    """The drives `node.cfg.drives.driver` names; None for the generic ones."""
+    """The drives `node.cfg.drives.driver` names (one of `ssmp_ctrl.params.DRIVERS`); None
+    for the generic ones, which `PlantNode` answers itself."""
     kind = node.cfg.drives.driver
+    if kind not in DRIVERS:
+        raise ConfigError(
+            f"drives.driver: unknown driver {kind!r}; choose from {', '.join(DRIVERS)}"
+        )
     if kind == "cia402":
         from .cia402_drive import Cia402Drives
 
@@ -98,6 +105,9 @@ EXIT_IDLE = "idle_timeout"
 EXIT_START_TIMEOUT = "start_timeout"
 EXIT_CONTROLLER_STOPPED = "controller_stopped"
 EXIT_INTERRUPTED = "interrupted"
+EXIT_BUS_ERROR = "bus_error"  # receives failed MAX_RECV_ERRORS_IN_ROW times in a row
+
+MAX_RECV_ERRORS_IN_ROW = 50  # a receive error is a discarded frame; this many: the bus is gone
 
 
 @dataclass
@@ -114,6 +124,7 @@ class NodeStats:
     rejected: int = 0  # our IDs failing the DLC or checksum check
     ignored: int = 0  # foreign IDs, and our frames the plant does not consume
     send_errors: int = 0
+    recv_errors: int = 0  # receives that raised (a datagram that is no frame…): discarded
     dropped_steps: int = 0  # real-time: steps skipped after falling behind
     max_late_s: float = 0.0  # real-time: worst lateness of a physics step
     exit_reason: str = ""
@@ -128,6 +139,7 @@ class NodeStats:
             f"{self.wall_time_s:.3f} s wall, {rate:.0f} steps/s); frames in {self.frames_in}, "
             f"out {self.frames_out}, torque {self.torque_cmds}, sync {self.syncs}, "
             f"rejected {self.rejected}, send errors {self.send_errors}, "
+            f"receive errors {self.recv_errors}, "
             f"dropped steps {self.dropped_steps}; final pose x={s.x:.3f} m y={s.y:.3f} m "
             f"phi={wrap_angle(s.phi):.4f} rad"
         )
@@ -166,6 +178,7 @@ class PlantNode:
         self._fb_counters = [0, 0, 0, 0]
         self._loc_counter = 0
         self._grace_deadline: float | None = None
+        self._recv_errors_in_row = 0
         self._lock = threading.Lock()
         self.drives = make_emulation(self)
 
@@ -290,6 +303,20 @@ class PlantNode:
             else:
                 self.stats.frames_out += 1
 
+    def _recv(self, timeout: float) -> can.Message | None:
+        """One receive; an error is a discarded frame, counted (a stray datagram on udp);
+        `_BusGoneError` after MAX_RECV_ERRORS_IN_ROW in a row."""
+        try:
+            msg = self.bus.recv(timeout)
+        except can.CanError:
+            self.stats.recv_errors += 1
+            self._recv_errors_in_row += 1
+            if self._recv_errors_in_row >= MAX_RECV_ERRORS_IN_ROW:
+                raise _BusGoneError from None
+            return None
+        self._recv_errors_in_row = 0
+        return msg
+
     def _stop_due(self, now: float, grace_s: float) -> bool:
         """The controller said it stopped and every drive is off, for `grace_s`."""
         if not self.controller_stopped or any(m.state == DriveState.ENABLED for m in self.motors):
@@ -318,6 +345,8 @@ class PlantNode:
         serve = self._run_lockstep if self.lockstep else self._run_realtime
         try:
             self.stats.exit_reason = serve(stop_event, idle_timeout_s, start_timeout_s, grace_s)
+        except _BusGoneError:
+            self.stats.exit_reason = EXIT_BUS_ERROR
         finally:
             if self.drives is not None:
                 self.drives.close()
@@ -332,7 +361,7 @@ class PlantNode:
         start_timeout_s: float | None,
         grace_s: float,
     ) -> str:
-        bus, handle, monotonic = self.bus, self.handle, time.monotonic
+        handle, monotonic = self.handle, time.monotonic
         started = monotonic()
         last_sync: float | None = None
         next_boot = started
@@ -357,7 +386,7 @@ class PlantNode:
                 timeout = min(timeout, last_sync + idle_timeout_s - now)
             if self.drives is not None:
                 timeout = min(timeout, self.drives.tick(now) - now)
-            msg = bus.recv(max(timeout, 0.0))
+            msg = self._recv(max(timeout, 0.0))
             if msg is None:
                 continue
             frame = handle(msg)
@@ -384,7 +413,7 @@ class PlantNode:
         start_timeout_s: float | None,
         grace_s: float,
     ) -> str:
-        bus, handle, monotonic, st = self.bus, self.handle, time.monotonic, self.stats
+        handle, monotonic, st = self.handle, time.monotonic, self.stats
         dt = self.dt_s
         rate_hz = self.cfg.controller.rate_hz
         fb_T = 1.0 / (self.cfg.sil.feedback_rate_hz or rate_hz)
@@ -431,7 +460,7 @@ class PlantNode:
                 deadline = min(deadline, self.drives.tick(now))
             remaining = deadline - monotonic()
             timeout = 0.0 if remaining <= self.spin_s else min(remaining - self.spin_s, POLL_S)
-            msg = bus.recv(timeout)
+            msg = self._recv(timeout)
             if msg is None:
                 continue
             frame = handle(msg)
@@ -442,6 +471,10 @@ class PlantNode:
                     last_ctrl = monotonic()
             elif isinstance(frame, TorqueCommand | Sync | Heartbeat):
                 last_ctrl = monotonic()
+
+
+class _BusGoneError(Exception):
+    """Receives keep failing: the plant's bus went away."""
 
 
 def serve(
@@ -534,20 +567,73 @@ def start_plant_thread(
     return PlantThread(node, shutdown_bus=shutdown_bus, **run_kwargs).start()
 
 
-def child_main() -> None:
-    """Entry of the plant process that `spawn_plant` starts.
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
-    stdin: the pickled (cfg, bus_kwargs, initial_pose, lockstep, run_kwargs); stdout: one
-    byte b"R" once the bus is open, then the pickled (NodeStats | None, error | None).
-    SIGTERM and SIGINT stop it like its stop event. Stray prints go to stderr."""
+
+def _die_with_parent(parent_pid: int, stop: threading.Event) -> None:
+    """The child ends with its parent, however the parent ends (SIGKILL included).
+
+    Two ways, either suffices: on Linux prctl(PR_SET_PDEATHSIG, SIGTERM), whose handler
+    sets `stop` (it fires when the thread that spawned the child ends: spawn from a
+    thread that lives as long as the plant); and everywhere, the stdin pipe, which the
+    parent keeps open until `stop()`: its end of file (the parent's last descriptor
+    closed, by `stop()` or by the kernel on the parent's death) sets `stop` too."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        with contextlib.suppress(OSError, AttributeError):
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    if os.getppid() != parent_pid:  # the parent died before the prctl above
+        stop.set()
+
+    def watch() -> None:  # on the raw descriptor: no buffered object's lock at exit
+        with contextlib.suppress(OSError):
+            while os.read(0, 64):
+                pass
+        stop.set()
+
+    threading.Thread(target=watch, name="ssmp-parent-watch", daemon=True).start()
+
+
+def _read_exact(fd: int, n: int) -> bytes:
+    chunks, left = [], n
+    while left:
+        chunk = os.read(fd, left)
+        if not chunk:
+            raise EOFError("the parent went away before sending the plant's set-up")
+        chunks.append(chunk)
+        left -= len(chunk)
+    return b"".join(chunks)
+
+
+def _read_payload(fd: int = 0) -> bytes:
+    """The length-prefixed payload on the parent's pipe (the pipe stays open after it;
+    read unbuffered, so nothing of what follows is taken from it here)."""
+    size = int.from_bytes(_read_exact(fd, 8), "little")
+    return _read_exact(fd, size)
+
+
+def child_main() -> None:
+    """Entry of the plant process that `spawn_plant` starts (argv[1]: the parent's PID).
+
+    stdin: an 8-byte length, then the pickled (cfg, bus_kwargs, initial_pose, lockstep,
+    run_kwargs); the pipe stays open, and its end means the parent is gone
+    (`_die_with_parent`). stdout: one byte b"R" once the bus is open, then the pickled
+    (NodeStats | None, error | None). SIGTERM and SIGINT stop it like its stop event.
+    Stray prints go to stderr."""
     out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
+    # a parent may spawn with them blocked (ssmp_ctrl.cli.sil), and a mask is inherited
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM, signal.SIGINT})
     result: tuple[NodeStats | None, str | None] = (None, None)
     try:
-        cfg, bus_kwargs, initial_pose, lockstep, run_kwargs = pickle.load(sys.stdin.buffer)
+        payload = _read_payload()
+        _die_with_parent(int(sys.argv[1]) if len(sys.argv) > 1 else os.getppid(), stop)
+        cfg, bus_kwargs, initial_pose, lockstep, run_kwargs = pickle.loads(payload)
         bus = can.Bus(**bus_kwargs)
         try:
             from .faults import with_faults  # `faults=` of spawn_plant
@@ -562,8 +648,9 @@ def child_main() -> None:
     except Exception as exc:
         result = (None, f"{type(exc).__name__}: {exc}")
     finally:
-        out.write(pickle.dumps(result))
-        out.close()
+        with contextlib.suppress(OSError):  # a parent gone (SIGKILL) reads nothing more
+            out.write(pickle.dumps(result))
+            out.close()
 
 
 class PlantProcess:
@@ -582,14 +669,20 @@ class PlantProcess:
     ):
         payload = pickle.dumps((cfg, dict(bus_kwargs), tuple(initial_pose), lockstep, run_kwargs))
         self.process = subprocess.Popen(
-            [sys.executable, "-c", "from hil_sim.node import child_main; child_main()"],
+            [
+                sys.executable,
+                "-c",
+                "from hil_sim.node import child_main; child_main()",
+                str(os.getpid()),
+            ],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
         )
         assert self.process.stdin is not None and self.process.stdout is not None
         self._out = self.process.stdout
-        self.process.stdin.write(payload)
-        self.process.stdin.close()
+        self._pipe = self.process.stdin  # open while the plant should live (child_main)
+        self._pipe.write(len(payload).to_bytes(8, "little") + payload)
+        self._pipe.flush()
         self.ready = False
         self._head = b""
         self.stats: NodeStats | None = None
@@ -626,6 +719,8 @@ class PlantProcess:
 
     def stop(self, timeout_s: float = 5.0) -> NodeStats | None:
         """SIGTERM (the child stops like on its stop event) and wait; kill it if it hangs."""
+        with contextlib.suppress(OSError):
+            self._pipe.close()
         if self.is_alive():
             self.process.terminate()
         stats = self.join(timeout_s)
@@ -652,7 +747,8 @@ def spawn_plant(
 ) -> PlantProcess:
     """Start a plant in a child process on `can.Bus(**bus_kwargs)`.
 
-    e.g. bus_kwargs = {"interface": "udp_multicast", "channel": "239.74.163.2",
-    "port": 43113}; `run_kwargs` go to `PlantNode.run`. Call `wait_ready` before the
-    first frame, and `stop` (or use it as a context manager) when done."""
+    e.g. bus_kwargs = {"interface": "udp_multicast", "channel": UDP_GROUP, "port": 43113}
+    (`ssmp_ctrl.runtime.bus.UDP_GROUP`); `run_kwargs` go to `PlantNode.run`. Call
+    `wait_ready` before the first frame, and `stop` (or use it as a context manager)
+    when done."""
     return PlantProcess(cfg, bus_kwargs, initial_pose, lockstep, **run_kwargs)

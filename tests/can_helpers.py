@@ -42,10 +42,10 @@ from ssmp_ctrl.protocol.frames import (
     TorqueCommand,
     WheelFeedback,
 )
+from ssmp_ctrl.runtime.bus import UDP_GROUP
 from ssmp_ctrl.runtime.loop import LoopResult
 from ssmp_ctrl.runtime.session import RunSpec, run_controller
 
-UDP_GROUP = "239.74.163.2"
 DEFAULT_POSE = offset_start(make_trajectory("circle"))  # (0.5, -0.5, 0.2) from the circle
 WAIT_S = 30.0  # bound of every wait for a subprocess (start-up imports included)
 
@@ -304,13 +304,18 @@ class FakeDrives:
             timeout = 0.05 if self.lockstep else max(0.0, next_send - time.monotonic())
             msg = self.bus.recv(timeout)
             if msg is not None:
-                self._take(msg)
+                self._take(msg, answer=True)
             if not self.lockstep and time.monotonic() >= next_send:
                 self._answer(self._counter)
                 self._counter += 1
                 next_send += self.period_s
+        while (msg := self.bus.recv(0.0)) is not None:  # what was sent before the stop
+            with contextlib.suppress(FrameError):
+                frame = self.protocol.decode(msg)
+                if isinstance(frame, TorqueCommand):
+                    self.commands[frame.wheel].append(frame)
 
-    def _take(self, msg: can.Message, answer: bool = True) -> None:
+    def _take(self, msg: can.Message, answer: bool) -> None:
         try:
             frame = self.protocol.decode(msg)
         except FrameError:
@@ -329,6 +334,6 @@ class FakeDrives:
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
         self._thread.join(5.0)
-        while (msg := self.bus.recv(0.0)) is not None:  # what the controller sent last
-            self._take(msg, answer=False)
+        while (msg := self.bus.recv(0.0)) is not None:  # what came after the last read:
+            self._take(msg, answer=False)  # the controller's final disable frames
         self.bus.shutdown()

@@ -46,6 +46,7 @@ def circle_70s() -> SimResult:
     return simulate(Config(), Circle(), 70.0, offset_start(Circle()))
 
 
+@pytest.mark.slow
 def test_square_tracks_to_a_fraction_of_a_mm_before_each_corner() -> None:
     """coulomb/coulomb square, 80 s. Measured: max position error in t ∈ [20k − 0.5, 20k)
     is 0.23 mm (k = 1), 0.13 mm (k = 2, 3, 4); after each corner it spikes to 1.11 m;
@@ -65,10 +66,11 @@ def test_square_tracks_to_a_fraction_of_a_mm_before_each_corner() -> None:
     assert res.summary["final_position_error_m"] == pytest.approx(2.7e-3, abs=0.5e-3)
 
 
+@pytest.mark.slow
 def test_circle_stays_bounded(circle_70s: SimResult) -> None:
     """coulomb/coulomb circle. Measured (70 s run): final (mean over the last 7 s)
     5.71 cm; over t ≥ 30 s between 3.7 and 7.7 cm; lateral slip r·η3 ≈ 5.8 cm/s
-    (NOTES says ≈ a·ω = 8 cm/s); largest torque 219 N·m (the start from rest)."""
+    (a·ω_d would be 8 cm/s); largest torque 219 N·m (the start from rest)."""
     s, c = circle_70s.summary, columns(circle_70s)
     t, err = c["t_s"], position_error(c)
     assert not s["diverged"]
@@ -81,6 +83,7 @@ def test_circle_stays_bounded(circle_70s: SimResult) -> None:
     assert s["max_abs_torque_Nm"] == pytest.approx(219.1, abs=1.0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("model", ["none", "paper"])
 def test_circle_diverges_without_lateral_friction(model: str) -> None:
     """none/none and paper/paper: nothing resists lateral slip. Measured: position error
@@ -108,6 +111,7 @@ class PhiMod2Pi:
         return dataclasses.replace(d, phi=d.phi % (2 * math.pi))
 
 
+@pytest.mark.slow
 def test_no_spike_where_the_heading_passes_pi_and_2pi(circle_70s: SimResult) -> None:
     """Measured per-cycle changes within ±0.5 s of t = 10π and 20π s: |Δe_φ| ≤ 3.2e-5 rad,
     |Δτ| ≤ 1.2e-4 N·m, against 1.4e-4 rad and 3.9e-3 N·m over the whole run after 10 s."""
@@ -124,6 +128,7 @@ def test_no_spike_where_the_heading_passes_pi_and_2pi(circle_70s: SimResult) -> 
     assert d_ephi[settled].max() < 2e-4 and d_tau[settled].max() < 5e-3
 
 
+@pytest.mark.slow
 def test_a_wrapped_desired_heading_changes_nothing(circle_70s: SimResult) -> None:
     """φ_d reported modulo 2π (a 2π jump at 62.8 s) gives the same run, to the bit."""
     wrapped = simulate(Config(), PhiMod2Pi(Circle()), 70.0, offset_start(Circle()))
@@ -147,6 +152,7 @@ class StraightLine:
         return Desired(t * c, t * s, self.phi_d, 1.0, 0.0, 0.0, 0.0)
 
 
+@pytest.mark.slow
 def test_heading_error_across_the_cut_is_small() -> None:
     """φ = π − ε against φ_d = −π + ε (ε = 0.01): e_φ = −2ε, not 2π − 2ε. Measured:
     |e_φ| ≤ 0.0201 rad throughout, max torque 106.9 N·m — as for the same problem rotated
@@ -166,3 +172,70 @@ def test_heading_error_across_the_cut_is_small() -> None:
     assert res.summary["max_abs_torque_Nm"] == pytest.approx(106.9, abs=0.5)
     assert res.summary["max_abs_torque_Nm"] < no_error.summary["max_abs_torque_Nm"]
     assert res.summary["final_position_error_m"] < 3e-3
+
+
+# --- the hooks of the one offline loop (run_closed_loop) ------------------------------------
+def test_perfect_sensing_is_the_default_and_equals_an_explicit_unit_slip_scale() -> None:
+    from ssmp_ctrl.sim.closed_loop import Sensing, run_closed_loop
+
+    traj, cfg = Circle(), Config()
+    a = run_closed_loop(cfg, traj, 1.0, offset_start(traj), keep_true=True)
+    # an imperfect Sensing that measures the same: takes the other branch, same numbers
+    b = run_closed_loop(cfg, traj, 1.0, offset_start(traj), keep_true=True, sensing=Sensing(seed=1))
+    assert a.series.data == b.series.data
+    assert np.array_equal(a.true_rows, b.true_rows)
+
+
+def test_delay_feeds_the_controller_the_measurement_of_k_minus_delay() -> None:
+    from ssmp_ctrl.sim.closed_loop import Sensing, run_closed_loop
+
+    traj, cfg = Circle(), Config()
+    seen: list = []
+    run = run_closed_loop(
+        cfg, traj, 0.1, offset_start(traj), keep_true=True, sensing=Sensing(delay_cycles=3),
+        on_cycle=lambda k, t, state, m, out: seen.append((state, m)),
+    )  # fmt: skip
+    assert run.cycles == len(seen) == 50
+    for k, (_, m) in enumerate(seen):
+        state = seen[max(0, k - 3)][0]
+        assert (m.x, m.y, m.phi, m.eta) == (state.x, state.y, state.phi, state.eta)
+    rows = run.true_rows
+    assert rows[:, 0].tolist() == [k * 0.002 for k in range(50)]
+    assert rows[10, 1] == seen[10][0].x  # true rows hold the true state, not the delayed one
+
+
+def test_noise_is_seeded_and_slip_scale_scales_eta3() -> None:
+    from ssmp_ctrl.sim.closed_loop import Sensing, run_closed_loop
+
+    traj, cfg = Circle(), Config()
+    pairs = []
+    sensing = Sensing(noise_pos_m=0.01, slip_scale=2.0, seed=3)
+    run_closed_loop(cfg, traj, 0.02, offset_start(traj), sensing=sensing,
+                    on_cycle=lambda k, t, s, m, out: pairs.append((s, m)))  # fmt: skip
+    again = []
+    run_closed_loop(cfg, traj, 0.02, offset_start(traj), sensing=sensing,
+                    on_cycle=lambda k, t, s, m, out: again.append(m))  # fmt: skip
+    assert [m for _, m in pairs] == again
+    rng = np.random.default_rng(3)
+    for s, m in pairs:
+        e = rng.standard_normal(6)
+        assert m.x == s.x + 0.01 * e[0] and m.phi == s.phi  # σ_phi = 0: e[2] drawn, unused
+        assert m.eta == (s.eta[0], s.eta[1], s.eta[2] * 2.0)
+
+
+def test_an_exception_of_the_caught_kind_ends_the_run_without_its_row() -> None:
+    from ssmp_ctrl.sim.closed_loop import run_closed_loop
+
+    def boom(k, t, state, m, out) -> None:
+        if k == 7:
+            raise ValueError("the plant blew up")
+
+    traj = Circle()
+    run = run_closed_loop(
+        Config(), traj, 1.0, offset_start(traj), keep_true=True, catch=(ValueError,),
+        on_cycle=boom,
+    )  # fmt: skip
+    assert (run.stop, run.cycles, run.reason) == ("exception", 7, "ValueError: the plant blew up")
+    assert run.stop_t_s == 7 * 0.002 and len(run.true_rows) == 7
+    with pytest.raises(ValueError):
+        run_closed_loop(Config(), traj, 1.0, offset_start(traj), on_cycle=boom)

@@ -46,8 +46,8 @@ def _value(s: cantools.database.Signal) -> st.SearchStrategy:
     )  # without a DBC range: the field's own (nothing to clamp)
     if s.is_float:
         raw_lo, raw_hi = -3.0e38, 3.0e38
-    lo = s.minimum if s.minimum is not None else (raw_lo + 1) * s.scale + s.offset
-    hi = s.maximum if s.maximum is not None else (raw_hi - 1) * s.scale + s.offset
+    lo = s.minimum if s.minimum is not None else raw_lo * s.scale + s.offset
+    hi = s.maximum if s.maximum is not None else raw_hi * s.scale + s.offset
     span = hi - lo
     if s.is_float:
         edge = st.sampled_from([lo, hi, 0.0, -0.0])
@@ -62,6 +62,26 @@ def _value(s: cantools.database.Signal) -> st.SearchStrategy:
     beyond = st.floats(lo - span, hi + span, allow_nan=False)
     steps = st.integers(-(2 ** (s.length - 1)), 2**s.length).map(lambda r: r * s.scale + s.offset)
     return st.one_of(inside, beyond, steps)
+
+
+def _clamped(s: cantools.database.Signal, v):
+    """What the codec promises to encode for `v`: the value clamped to the DBC range, and
+    an integer signal's raw value (by cantools' own conversion) saturated at its field's
+    ends, where cantools itself would raise OverflowError."""
+    lo = s.minimum if s.minimum is not None else v
+    hi = s.maximum if s.maximum is not None else v
+    v = min(max(v, lo), hi)
+    if s.is_float:
+        return v
+    raw_lo, raw_hi = (
+        (-(2 ** (s.length - 1)), 2 ** (s.length - 1) - 1) if s.is_signed else (0, 2**s.length - 1)
+    )
+    raw = s.conversion.numeric_scaled_to_raw(v)
+    if raw < raw_lo:
+        return s.conversion.raw_to_scaled(raw_lo)
+    if raw > raw_hi:
+        return s.conversion.raw_to_scaled(raw_hi)
+    return v
 
 
 def _same(a, b) -> bool:
@@ -80,12 +100,7 @@ def test_encode_is_cantools_encode_of_the_clamped_values(m, data) -> None:
     codec = compile_message(m, checksum_signal=cs)
     values = {n: data.draw(_value(m.get_signal_by_name(n)), label=n) for n in codec.names}
     got = codec.encode(*(values[n] for n in codec.names))
-    clamped = {}
-    for n, v in values.items():
-        s = m.get_signal_by_name(n)
-        lo = s.minimum if s.minimum is not None else v
-        hi = s.maximum if s.maximum is not None else v
-        clamped[n] = min(max(v, lo), hi)
+    clamped = {n: _clamped(m.get_signal_by_name(n), v) for n, v in values.items()}
     if cs is not None:
         clamped[cs] = 0
     want = bytearray(m.encode(clamped, strict=False, scaling=True))
@@ -151,3 +166,12 @@ def test_what_cannot_be_compiled_is_refused_at_load() -> None:
     )  # fmt: skip
     with pytest.raises(ValueError, match=r"Big\.S: big-endian"):
         compile_message(big)
+
+
+def test_a_value_beyond_a_field_without_range_saturates_not_wraps() -> None:
+    """ODrive's Set_Input_Pos has signed 16-bit feed-forwards of 1 mNm and 1 mrev/s and
+    no DBC range: +33 Nm is the field's +32.767 Nm, not a wrapped −32.536 Nm."""
+    db = cantools.database.load_file(str(dbc_path("odrive-cansimple.dbc")))
+    c = compile_message(db.get_message_by_name("Axis0_Set_Input_Pos"))
+    assert c.names == ("Input_Pos", "Vel_FF", "Torque_FF")
+    assert c.decode(c.encode(1.0, -40.0, 33.0)) == pytest.approx((1.0, -32.768, 32.767))

@@ -45,8 +45,10 @@ from ssmp_ctrl.cli import main
 from ssmp_ctrl.core.trajectory import make_trajectory, offset_start
 from ssmp_ctrl.params import Config, ConfigError
 from ssmp_ctrl.protocol.frames import ControllerState, FrameError, SsmpProtocol, WheelFeedback
-from ssmp_ctrl.reports.fault_matrix import ROWS, Row, read_log_facts, run_row
+from ssmp_ctrl.reports.fault_matrix import ROWS, START_S, Row, read_log_facts, run_row
 from ssmp_ctrl.runtime.session import RunSpec, run_controller
+
+pytestmark = pytest.mark.slow  # every fault in a SIL run
 
 CFG = Config()
 PROTOCOL = SsmpProtocol()
@@ -220,11 +222,15 @@ def test_fault_ends_in_the_documented_reaction(row: Row, tmp_path: Path) -> None
     events = run.summary["events"]
     assert events[-1]["kind"] == row.state and events[-1]["wheel"] == row.wheel
     assert row.reason in events[-1]["reason"]
-    if row.bound_cycles is None:  # tolerated: ran to the end and tracked
+    if row.state == "STOPPED":  # tolerated: ran to the end and tracked
+        assert row.bound_cycles is None
         assert run.summary["cycles"] >= round(row.duration_s / DT) - 1
         return
     assert run.first_cycle is not None and run.log.stop_cycle is not None
-    assert 0 <= run.latency_cycles <= row.bound_cycles  # type: ignore[operator]
+    assert run.latency_cycles is not None and run.latency_cycles >= 0
+    if row.bound_cycles is not None:  # a documented bound, well inside the run
+        assert row.bound_cycles < round((row.duration_s - START_S) / DT)
+        assert run.latency_cycles <= row.bound_cycles
     if row.wheel is not None:
         assert f"wheel {row.wheel} " in run.message
     if row.reason == "BAD_FRAMES":  # every discarded frame is an event with its wheel
@@ -316,7 +322,10 @@ def test_plant_killed_mid_run_over_udp_stops_the_controller(tmp_path: Path) -> N
     log = out / "frames.log"
     config = tmp_path / "no-drive-timeout.toml"
     config.write_text("[sil]\ncommand_timeout_s = 0.0\n")
+    # SCHED_FIFO (the plant child inherits it): on a loaded machine the run may
+    # otherwise end on its own feedback watchdog before the kill
     args = ("sil", *udp_args(free_udp_port()), "--config", str(config), "--duration", "20")
+    args += ("--rt-priority", "10")
     args += ("--out", str(out))
     with ssmp_process(args, ssmp_env()) as proc:
         deadline = time.monotonic() + WAIT_S

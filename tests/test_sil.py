@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import itertools
 import json
 import logging
 import os
@@ -41,6 +42,8 @@ from ssmp_ctrl.params import Bus
 from ssmp_ctrl.protocol.frames import ControllerState, Heartbeat, SsmpProtocol, StopReason, Sync
 from ssmp_ctrl.runtime.bus import UDP_GROUP, UDP_PORT, BusError, open_bus, resolve
 from ssmp_ctrl.runtime.replay import check, load_run_info
+
+pytestmark = pytest.mark.slow  # SIL runs over buses, across processes, in real time
 
 SETTINGS = (
     "--trajectory", "circle", "--duration", "20", "--initial", "0.5,-0.5,0.2",
@@ -133,7 +136,7 @@ def test_realtime_run_writes_its_statistics(tmp_path) -> None:
     s = read_summary(out)
     loop = s["loop"]
     assert loop["lockstep"] is False
-    assert loop["cycles"] > 0 and loop["overruns"] >= 0
+    assert loop["cycles"] > 0
     _pct_ok(loop["lateness_us"])
     _pct_ok(loop["compute_us"])
     rows = read_frames(out / "frames.log")
@@ -144,6 +147,8 @@ def test_realtime_run_writes_its_statistics(tmp_path) -> None:
     syncs = [r.frame.cycle for r in rows if isinstance(r.frame, Sync)]
     # every cycle run and every deadline skipped is on the grid the SYNCs count
     assert syncs == sorted(syncs) and len(set(syncs)) == len(syncs)
+    # the overruns are the deadlines skipped: the gaps between the SYNCs' cycle indices
+    assert sum(b - a - 1 for a, b in itertools.pairwise(syncs)) == loop["overruns"]
     last_hb = heartbeats(rows)[-1]
     if res.returncode == 0:
         assert (s["final_state"], s["stop_reason"]) == ("STOPPED", "NONE")
@@ -158,7 +163,7 @@ def test_realtime_run_writes_its_statistics(tmp_path) -> None:
         assert last_hb.fault_code == StopReason[s["stop_reason"]]
     # the real-time log recomputes exactly too (the SYNC gives each cycle's instant)
     cfg, spec = load_run_info(out / "run.json")
-    chk = check(out / "frames.log", cfg, spec)
+    chk = check(out / "frames.log", cfg, spec, s)  # (held cycles after a stall, overruns)
     assert chk.cycles == s["cycles"] and chk.max_diff_Nm == 0.0
 
 
@@ -305,7 +310,10 @@ def test_bus_shorthands() -> None:
         "channel": UDP_GROUP,
         "port": UDP_PORT,
     }
-    assert (UDP_GROUP, UDP_PORT) == ("239.74.163.2", 43113)
+    from can.interfaces.udp_multicast import UdpMulticastBus
+
+    assert UdpMulticastBus.DEFAULT_GROUP_IPv4 == UDP_GROUP  # python-can's own default group
+    assert UDP_PORT == 43113
     assert resolve(Bus(bus="virtual"))["interface"] == "virtual"
     assert resolve(Bus(bus="can0")) == {"interface": "socketcan", "channel": "can0"}
     assert resolve(Bus(bus="udp", channel="239.1.2.3"))["channel"] == "239.1.2.3"

@@ -4,14 +4,44 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
+import os
 from pathlib import Path
 
 from pydantic import ValidationError
 
 from ssmp_ctrl.errors import ConfigError
-from ssmp_ctrl.params import Config, load_config
+from ssmp_ctrl.output import ensure_out_dir, existing_file, out_dir
+from ssmp_ctrl.params import (
+    DRIVERS,
+    FRICTION_MODEL_NAMES,
+    LAWS,
+    TRAJECTORIES,
+    Config,
+    load_config,
+    ranged,
+)
+
+__all__ = ["ensure_out_dir", "existing_file", "out_dir"]  # (the path types, re-exported)
 
 Pose = tuple[float, float, float]
+
+
+# What a run of a robot can mean: the bounds of the command-line values.
+MAX_DURATION_S = 3600.0  # one hour: longer is several runs (the time series is kept)
+MAX_POSITION_M = 1e4  # |x|, |y| of a start pose: 10 km from the origin
+MAX_HEADING_RAD = 100.0  # |φ| of a start pose (any heading, some turns of it)
+MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 10_000.0  # = controller.rate_hz in params.py
+MAX_TORQUE_NM = 10_000.0  # --torque-limit (or inf: no limit)
+
+seconds = ranged(float, 0.0, MAX_DURATION_S, low_open=True, unit=" s")
+rate_hz = ranged(float, MIN_RATE_HZ, MAX_RATE_HZ, unit=" Hz")
+
+
+def torque_limit(text: str) -> float:
+    if text.strip().lower() in ("inf", "+inf", "infinity"):
+        return math.inf
+    return ranged(float, 0.0, MAX_TORQUE_NM, low_open=True, unit=" N·m (or inf)")(text)
 
 
 def triple(text: str) -> Pose:
@@ -19,28 +49,55 @@ def triple(text: str) -> Pose:
         x, y, phi = (float(v) for v in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected X,Y,PHI (m, m, rad), got {text!r}") from None
+    if not all(math.isfinite(v) for v in (x, y, phi)):
+        raise argparse.ArgumentTypeError(f"X,Y,PHI must be finite, got {text!r}")
+    if max(abs(x), abs(y)) > MAX_POSITION_M or abs(phi) > MAX_HEADING_RAD:
+        raise argparse.ArgumentTypeError(
+            f"X,Y within ±{MAX_POSITION_M:g} m and PHI within ±{MAX_HEADING_RAD:g} rad, "
+            f"got {text!r}"
+        )
     return x, y, phi
+
+
+class EstopNotConfirmedError(ConfigError):
+    """Frames that enable real drives, without a confirmed hardware E-stop."""
+
+    def __init__(self, what: str = "drive real motors"):
+        super().__init__(
+            f"refusing to {what} without a hardware E-stop: confirm one is in reach with "
+            "--i-have-estop (or i_have_estop = true in the config). This software's stop "
+            "paths are no substitute for it."
+        )
+
+
+def add_estop_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--i-have-estop", action="store_true", help="a hardware E-stop is in reach")
 
 
 def add_run_options(p: argparse.ArgumentParser, *, plant: bool = True) -> None:
     """Options shared by every command that runs the controller; `plant`: the simulated
-    plant's own options too (not on a robot)."""
-    p.add_argument("--config", type=Path, help="TOML file of parameters (see examples/robot.toml)")
+    plant's own options too (not on a robot: plant friction; and the start pose is the
+    robot's, the trajectory anchored to it by default)."""
     p.add_argument(
-        "--trajectory",
-        default="circle",
-        choices=("circle", "square", "smooth-square", "figure8", "line"),
+        "--config", type=existing_file, help="TOML file of parameters (see examples/robot.toml)"
     )
-    p.add_argument("--trajectory-file", type=Path, help="CSV with columns t,x,y (s, m, m)")
-    p.add_argument("--duration", type=float, help="seconds (default: the trajectory's own)")
-    p.add_argument("--rate", type=float, help="control rate in Hz (default 500)")
+    p.add_argument("--trajectory", default="circle", choices=TRAJECTORIES)
+    p.add_argument("--trajectory-file", type=existing_file, help="CSV with columns t,x,y (s, m, m)")
+    p.add_argument(
+        "--duration",
+        type=seconds,
+        help=f"seconds, ≤ {MAX_DURATION_S:g} (default: the trajectory's)",
+    )
+    p.add_argument("--rate", type=rate_hz, help="control rate in Hz, 1–10000 (default 500)")
     if plant:
-        p.add_argument("--plant-friction", choices=("coulomb", "paper", "none"))
-    p.add_argument("--controller-friction", choices=("coulomb", "paper", "none"))
-    p.add_argument("--torque-limit", type=float, help="per-wheel torque limit in N·m")
+        p.add_argument("--plant-friction", choices=FRICTION_MODEL_NAMES)
+    p.add_argument("--controller-friction", choices=FRICTION_MODEL_NAMES)
+    p.add_argument(
+        "--torque-limit", type=torque_limit, help="per-wheel torque limit in N·m (or inf)"
+    )
     p.add_argument(
         "--law",
-        choices=("paper", "slip-aware", "baseline"),
+        choices=LAWS,
         help="tracking law (default: paper, the article's, unchanged)",
     )
     p.add_argument(
@@ -49,18 +106,38 @@ def add_run_options(p: argparse.ArgumentParser, *, plant: bool = True) -> None:
         default=None,
         help="slow the reference along its path while the torque limit is reached",
     )
-    p.add_argument(
-        "--initial",
-        type=triple,
-        help="start pose X,Y,PHI (default: trajectory start + (0.5, -0.5, 0.2))",
-    )
+    if plant:
+        p.add_argument(
+            "--initial",
+            type=triple,
+            help="start pose X,Y,PHI (default: trajectory start + (0.5, -0.5, 0.2))",
+        )
+    else:
+        p.add_argument(
+            "--initial",
+            type=triple,
+            help="assert the start pose X,Y,PHI (m, m, rad): dead reckoning starts there and "
+            "the first localization sample must agree (default: the first localization "
+            "sample, else the dead-reckoning origin 0,0,0)",
+        )
     p.add_argument("--out", type=Path, default=Path("out"), help="output directory")
+
+
+def add_anchor_option(p: argparse.ArgumentParser, default: str) -> None:
+    p.add_argument(
+        "--anchor",
+        choices=("robot", "world"),
+        default=default,
+        help="robot: the trajectory (figure or CSV path) starts at the robot's pose, "
+        "translated and rotated there; world: as given, in world coordinates "
+        f"(default: {default})",
+    )
 
 
 def add_driver_option(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--driver",
-        choices=("generic", "cia402", "odrive"),
+        choices=DRIVERS,
         help="motor-driver protocol (default: drives.driver of the config, generic)",
     )
 
@@ -68,19 +145,32 @@ def add_driver_option(p: argparse.ArgumentParser) -> None:
 def add_log_option(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--log",
-        type=Path,
+        type=existing_file,
         help="frame log, format by suffix: .log (candump, default DIR/frames.log), .asc, .blf",
     )
 
 
+def add_mcap_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--mcap",
+        type=Path,
+        metavar="FILE",
+        help="also write the run as MCAP after it ends (as `ssmp export`; the `mcap` extra)",
+    )
+
+
 def add_run_info_option(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--run-info", type=Path, help="run.json of the run (default: beside the log)")
+    p.add_argument(
+        "--run-info", type=existing_file, help="run.json of the run (default: beside the log)"
+    )
 
 
 def add_realtime_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("real-time (robot computer)")
-    g.add_argument("--rt-priority", type=int, help="SCHED_FIFO priority 1-99")
-    g.add_argument("--cpu", type=int, help="pin the process to this CPU")
+    g.add_argument("--rt-priority", type=ranged(int, 1, 99), help="SCHED_FIFO priority 1-99")
+    g.add_argument(
+        "--cpu", type=ranged(int, 0, (os.cpu_count() or 1) - 1), help="pin the process to this CPU"
+    )
     g.add_argument("--lock-memory", action="store_true", help="mlockall the process")
 
 
@@ -110,8 +200,6 @@ def resolve_config(args: argparse.Namespace) -> Config:
         if getattr(args, "plant_friction", None):
             friction = dataclasses.replace(plant.friction, model=args.plant_friction)
             plant = dataclasses.replace(plant, friction=friction)
-        if args.duration is not None and not args.duration > 0:
-            raise ConfigError(f"command line: --duration must be positive (got {args.duration})")
         return with_driver(dataclasses.replace(cfg, controller=ctl, plant=plant), args)
     except ValidationError as exc:
         err = exc.errors()[0]

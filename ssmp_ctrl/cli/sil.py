@@ -5,14 +5,19 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import signal
 import sys
-from pathlib import Path
 
+from ssmp_ctrl.cli.controller import add_observer_options, add_reference_option
 from ssmp_ctrl.cli.options import (
+    add_anchor_option,
     add_driver_option,
     add_log_option,
+    add_mcap_option,
     add_realtime_options,
     add_run_options,
+    existing_file,
+    rate_hz,
     resolve_config,
     triple,
     with_driver,
@@ -26,14 +31,16 @@ PLANT_START_TIMEOUT_S = 300.0  # a child interpreter under emulation takes a min
 
 def add_arguments(name: str, p: argparse.ArgumentParser) -> None:
     if name == "plant":
-        p.add_argument("--config", type=Path)
+        p.add_argument("--config", type=existing_file)
         add_bus_options(p)
         p.add_argument("--lockstep", action="store_true")
         add_driver_option(p)
-        p.add_argument("--rate", type=float, help="control rate in Hz (lockstep step = 1/rate)")
+        p.add_argument("--rate", type=rate_hz, help="control rate in Hz (lockstep step = 1/rate)")
         p.add_argument("--initial", type=triple, help="start pose X,Y,PHI (default 0,0,0)")
         return
     add_run_options(p)
+    add_anchor_option(p, "world")
+    add_reference_option(p)
     add_bus_options(p)
     p.add_argument("--lockstep", action="store_true", help="one plant step per SYNC")
     p.add_argument(
@@ -45,6 +52,8 @@ def add_arguments(name: str, p: argparse.ArgumentParser) -> None:
     )
     add_driver_option(p)
     add_log_option(p)
+    add_mcap_option(p)
+    add_observer_options(p)
     add_realtime_options(p)
 
 
@@ -81,18 +90,33 @@ def cmd_sil(args: argparse.Namespace) -> int:
                 cfg, plant_bus, spec.initial_pose, spec.lockstep, idle_timeout_s=None, faults=faults
             )
         else:
-            plant = spawn_plant(
-                cfg, kwargs, spec.initial_pose, spec.lockstep, idle_timeout_s=None, faults=faults
-            )
+            with _signals_deferred():  # a SIGTERM now: after the stop below is in place
+                plant = spawn_plant(
+                    cfg, kwargs, spec.initial_pose, spec.lockstep, idle_timeout_s=None,
+                    faults=faults,
+                )  # fmt: skip
+                stack.callback(_stop_plant, plant)  # before the wait: a signal in it stops it
             if not plant.wait_ready(PLANT_START_TIMEOUT_S):
-                plant.stop()
                 raise BusError(f"the plant process did not start: {plant.error or 'no answer'}")
+            return
         stack.callback(_stop_plant, plant)
 
     def wrap_bus(bus):  # the ctrl-* kinds act on the controller's own bus
         return wrap_controller_bus(bus, faults, cfg, args.lockstep) if faults else bus
 
     return controller_run(args, cfg, bus_cfg, args.lockstep, start_plant, wrap_bus)
+
+
+@contextlib.contextmanager
+def _signals_deferred():
+    """SIGINT and SIGTERM held back (delivered on exit), where an interrupt would leave a
+    child process that nothing stops. (The plant child unblocks them for itself.)"""
+    sigs = {signal.SIGINT, signal.SIGTERM}
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def _stop_plant(plant) -> None:
@@ -109,8 +133,10 @@ def _stop_plant(plant) -> None:
 
 def cmd_plant(args: argparse.Namespace) -> int:
     from hil_sim.node import serve
+    from ssmp_ctrl.runtime.idplan import check_id_plan
 
     cfg = with_driver(load_config(args.config), args)
+    check_id_plan(cfg)
     bus_cfg = _auto(bus_from_args(cfg.bus, args))
     if args.rate is not None:
         cfg = dataclasses.replace(

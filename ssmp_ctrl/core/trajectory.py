@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import csv
 import functools
+import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -16,6 +18,7 @@ from typing import Protocol
 import numpy as np
 
 from ssmp_ctrl.errors import InputError
+from ssmp_ctrl.params import TRAJECTORIES
 
 
 @dataclass(frozen=True)
@@ -208,6 +211,10 @@ class TrajectoryError(InputError):
 
 
 MIN_SPEED_MPS = 1e-3  # a sampled path slower than this anywhere is rejected
+MAX_SAMPLES = 200_000  # rows of a trajectory file (an hour at 50 Hz and more)
+MAX_CSV_BYTES = 20_000_000  # its size
+MAX_COORDINATE_M = 1e4  # |x|, |y|: 10 km from the origin
+MIN_SAMPLE_STEP_S = 1e-4  # samples closer in time than this are no path a robot follows
 
 
 class SampledPath:
@@ -231,10 +238,18 @@ class SampledPath:
         """Read a CSV with a header naming the columns t, x, y (s, m, m)."""
         path = Path(path)
         try:
+            size = path.stat().st_size
+            if size > MAX_CSV_BYTES:
+                raise TrajectoryError(
+                    f"{path}: {size / 1e6:.0f} MB; a trajectory file is at most "
+                    f"{MAX_CSV_BYTES / 1e6:g} MB ({MAX_SAMPLES} samples)"
+                )
             with path.open(newline="") as fh:
-                rows = list(csv.DictReader(fh))
-        except (OSError, UnicodeDecodeError) as exc:
+                rows = list(itertools.islice(csv.DictReader(fh), MAX_SAMPLES + 1))
+        except (OSError, UnicodeDecodeError, csv.Error) as exc:
             raise TrajectoryError(f"{path}: cannot read: {exc}") from None
+        if len(rows) > MAX_SAMPLES:
+            raise TrajectoryError(f"{path}: more than {MAX_SAMPLES} samples")
         if not rows or not {"t", "x", "y"} <= set(rows[0]):
             raise TrajectoryError(f"{path}: needs a header with columns t,x,y")
         try:
@@ -246,20 +261,29 @@ class SampledPath:
             raise TrajectoryError(f"{path}: needs at least 6 samples, has {len(data)}")
         if not np.all(np.isfinite(data)):
             raise TrajectoryError(f"{path}: values must be finite")
-        if np.any(np.diff(data[:, 0]) <= 0):
-            i = int(np.argmax(np.diff(data[:, 0]) <= 0)) + 3
-            raise TrajectoryError(f"{path}: line {i}: t must increase strictly")
-        path_obj = cls(data[:, 0], data[:, 1:])
-        for t in np.linspace(0.0, path_obj.default_duration_s, 20 * len(data)):
-            try:
-                slow = path_obj.at(float(t)).v < MIN_SPEED_MPS
-            except TrajectoryError:
-                slow = True
-            if slow:
-                raise TrajectoryError(
-                    f"{path}: the path stops near t = {data[0, 0] + t:.3f} s "
-                    f"(speed below {MIN_SPEED_MPS * 1e3:g} mm/s: the heading is undefined)"
-                )
+        if np.any(np.abs(data[:, 1:]) > MAX_COORDINATE_M) or np.any(np.abs(data[:, 0]) > 1e6):
+            raise TrajectoryError(
+                f"{path}: x, y must be within ±{MAX_COORDINATE_M:g} m and t within ±1e6 s"
+            )
+        steps = np.diff(data[:, 0])
+        if np.any(steps < MIN_SAMPLE_STEP_S):
+            i = int(np.argmax(steps < MIN_SAMPLE_STEP_S)) + 3
+            raise TrajectoryError(
+                f"{path}: line {i}: t must increase by at least {MIN_SAMPLE_STEP_S:g} s"
+            )
+        try:
+            path_obj = cls(data[:, 0], data[:, 1:])
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+            raise TrajectoryError(f"{path}: no smooth path through the samples: {exc}") from None
+        ts = np.linspace(data[0, 0], data[-1, 0], 20 * len(data))
+        with np.errstate(all="ignore"):
+            speed = np.hypot(*path_obj._splines[1](ts).T)
+        slow = ~(speed >= MIN_SPEED_MPS)  # NaN counts as slow
+        if np.any(slow):
+            raise TrajectoryError(
+                f"{path}: the path stops near t = {ts[int(np.argmax(slow))]:.3f} s "
+                f"(speed below {MIN_SPEED_MPS * 1e3:g} mm/s: the heading is undefined)"
+            )
         return path_obj
 
     def at(self, t: float) -> Desired:
@@ -287,17 +311,50 @@ def offset_start(
     return (d.x + offset[0], d.y + offset[1], d.phi + offset[2])
 
 
+@dataclass(frozen=True)
+class Anchored:
+    """`base` moved rigidly so that it starts at `pose` (x, y in m, φ in rad): turned by
+    φ − φ_d(0) about its start, then translated there. v_d, ω_d and their derivatives are
+    those of `base` (a rigid motion changes neither)."""
+
+    base: Trajectory
+    pose: tuple[float, float, float]
+
+    @property
+    def default_duration_s(self) -> float:
+        return self.base.default_duration_s
+
+    def at(self, t: float) -> Desired:
+        d0, d = self.base.at(0.0), self.base.at(t)
+        x, y, phi = self.pose
+        turn = phi - d0.phi
+        c, s = math.cos(turn), math.sin(turn)
+        dx, dy = d.x - d0.x, d.y - d0.y
+        return Desired(
+            x + c * dx - s * dy, y + s * dx + c * dy, d.phi + turn,
+            d.v, d.omega, d.v_dot, d.omega_dot,
+        )  # fmt: skip
+
+
+def anchored(trajectory: Trajectory, pose: tuple[float, float, float]) -> Trajectory:
+    """`trajectory` placed with its start at `pose` (the robot's): translated and rotated."""
+    return Anchored(trajectory, pose)
+
+
 def make_trajectory(name: str, csv_path: str | Path | None = None) -> Trajectory:
     """The trajectory of a CLI name, or the one of `csv_path` when given."""
     if csv_path is not None:
         return SampledPath.from_csv(csv_path)
-    named = {
-        "circle": Circle,
-        "square": Square,
-        "smooth-square": SmoothSquare,
-        "figure8": FigureEight,
-        "line": Line,
-    }
-    if name not in named:
-        raise TrajectoryError(f"unknown trajectory {name!r}; choose from {', '.join(named)}")
-    return named[name]()
+    if name not in TRAJECTORY_CLASSES:
+        raise TrajectoryError(f"unknown trajectory {name!r}; choose from {', '.join(TRAJECTORIES)}")
+    return TRAJECTORY_CLASSES[name]()
+
+
+TRAJECTORY_CLASSES: dict[str, Callable[[], Trajectory]] = {
+    "circle": Circle,
+    "square": Square,
+    "smooth-square": SmoothSquare,
+    "figure8": FigureEight,
+    "line": Line,
+}  # keys: ssmp_ctrl.params.TRAJECTORIES (tests/test_lists.py)
+CLOSED_TRAJECTORIES = ("circle", "square", "figure8")  # the default of sweeps and tuning

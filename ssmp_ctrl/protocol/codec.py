@@ -6,11 +6,13 @@ generates one encode and one decode function for it, with every constant folded 
 Encoding clamps each signal to its DBC range in physical units (as cantools'
 ``strict`` check would refuse, we saturate: a wrapped int16 torque would reverse a
 wheel), converts to raw exactly as cantools' conversions do (``round((v - offset) /
-scale)``), and ORs the raw fields into one integer; decoding shifts and masks that
-integer and scales each field as cantools does (``raw * scale + offset``). So the bytes
-and values are the ones cantools gives, bit for bit (tests/test_codec.py checks that
-with hypothesis), at a fraction of the cost: no dict, no bitstruct, no per-signal
-objects.
+scale)``), saturates an integer raw value at its field's ends where the DBC range does
+not keep it inside (ODrive's file gives no ranges; cantools raises OverflowError for
+such a value even with ``strict=False``), and packs the raw fields (one `struct` when
+every signal is whole bytes, else shifts and masks into one integer); decoding unpacks
+and scales each field as cantools does (``raw * scale + offset``). So the bytes and
+values are the ones cantools gives, bit for bit (tests/test_codec.py checks that with
+hypothesis), at a fraction of the cost: no dict, no bitstruct, no per-signal objects.
 
 An optional checksum signal is filled in on encode and checked on decode with the
 ssmp rule: 0xFF XOR (sum of the other payload bytes + both ID bytes) mod 256.
@@ -103,8 +105,8 @@ def compile_message(
     dec.append(f"    if len(data) != {length}:")
     dec.append(f"        raise CodecError(f'{message.name}: DLC {{len(data)}}, expected {length}')")
     layout = _struct_layout(message, names, checksum_signal)
-    # encode with the same struct when clamping keeps every raw value in its field
-    pack_whole = layout is not None and all(_fits(sig) for sig in message.signals)
+    # encode with the same struct: clamping and saturation keep every raw value in its field
+    pack_whole = layout is not None
     if layout is not None:
         env["_S"] = struct.Struct(layout[0])
     if layout is not None and not layout[1]:
@@ -135,8 +137,18 @@ def compile_message(
         else:  # LinearConversion
             raw = f"({v} - {_literal(offset)}) / {_literal(scale)}"
             raw = raw if s.is_float else f"round({raw})"
-        if pack_whole:
+        if not s.is_float and not _fits(s):
+            # the DBC range (if any) leaves room beyond the field: saturate the raw value
+            # at the field's ends (cantools refuses such a value; wrapping it would turn
+            # e.g. +33 Nm in a signed 16-bit field of 1 mNm into −32.5 Nm)
+            lo_raw, hi_raw = _field(s)
             enc.append(f"    a{i} = {raw}")
+            enc.append(f"    if a{i} < {lo_raw}: a{i} = {lo_raw}")
+            enc.append(f"    elif a{i} > {hi_raw}: a{i} = {hi_raw}")
+            raw = f"a{i}"
+        if pack_whole:
+            if raw != f"a{i}":
+                enc.append(f"    a{i} = {raw}")
         else:
             if s.is_float:
                 f = "_F32" if s.length == 32 else "_F64"
@@ -190,6 +202,13 @@ def compile_message(
 _INT_CODES = {8: "b", 16: "h", 32: "i", 64: "q"}
 
 
+def _field(sig: cantools.database.Signal) -> tuple[int, int]:
+    """The raw values an integer signal's field holds."""
+    if sig.is_signed:
+        return -(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1
+    return 0, (1 << sig.length) - 1
+
+
 def _fits(sig: cantools.database.Signal) -> bool:
     """The clamped raw values of an integer signal stay within its field (so `struct`
     packs what the shifts and masks would); floats always do (they are clamped or raise
@@ -202,9 +221,8 @@ def _fits(sig: cantools.database.Signal) -> bool:
     if type(conv).__name__ == "NamedSignalConversion":
         conv = conv._conversion
     lo, hi = (conv.numeric_scaled_to_raw(v) for v in (sig.minimum, sig.maximum))
-    if sig.is_signed:
-        return -(1 << (sig.length - 1)) <= lo <= hi < 1 << (sig.length - 1)
-    return 0 <= lo <= hi < 1 << sig.length
+    field_lo, field_hi = _field(sig)
+    return field_lo <= lo <= hi <= field_hi
 
 
 def _struct_layout(

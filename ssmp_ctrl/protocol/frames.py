@@ -75,6 +75,7 @@ class StopReason(IntEnum):
     LOCALIZATION_LOST = 8
     EXCEPTION = 9
     FOLLOWING_ERROR = 10
+    RECV_FAILED = 11
 
 
 @dataclass(frozen=True)

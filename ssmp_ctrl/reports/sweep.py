@@ -1,15 +1,16 @@
 """Robustness sweeps (`ssmp sweep`); `ssmp_ctrl.reports.comparison` builds its report on them.
 
-A `Scenario` is one offline run of one law on one trajectory, with the plant's parameters
-scaled against the controller's (the controller keeps `Config()`'s, the paper's), noise on
-the measurement, a feedback delay of whole control cycles, a torque limit and a start
-offset. `run_scenario` runs it in a loop of its own (the loop of `simulate.simulate` plus
-the measurement path: noise, delay, the wheel-radius mismatch seen by the localization)
-and returns its figures, judged on the true state. `run_sweep` runs many, in parallel on
-the local cores (ProcessPoolExecutor) or on a Dask cluster, with a progress bar, and
-returns the rows in scenario order, whatever order they finish in, so the same seed gives
-the same table. A run that diverges (position error past the bound, a non-finite value,
-or an exception in the plant) is kept, marked diverged, with its time and reason.
+A `Scenario` is one offline run of one law on one trajectory, with the plant's
+parameters scaled against the controller's (the controller keeps `Config()`'s, the
+paper's), noise on the measurement, a feedback delay of whole control cycles, a torque
+limit and a start offset. `run_scenario` runs it in the one offline closed loop
+(`ssmp_ctrl.sim.closed_loop.run_closed_loop`, whose hooks give the measurement path:
+noise, delay, the wheel-radius mismatch seen by the localization) and returns its
+figures, judged on the true state. `run_sweep` runs many, in parallel on the local cores
+(ProcessPoolExecutor) or on a Dask cluster, with a progress bar, and returns the rows in
+scenario order, whatever order they finish in, so the same seed gives the same table. A
+run that diverges (position error past the bound, a non-finite value, or an exception in
+the plant) is kept, marked diverged, with its time and reason.
 
 `write_table` writes sweep.csv (one row per run) and sweep.md (per law and trajectory:
 runs, diverged, and each figure's mean ± std [min, max] over the runs that did not
@@ -26,7 +27,6 @@ import itertools
 import math
 import sys
 import time
-from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -34,16 +34,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ssmp_ctrl.core.controller import Measurement
-from ssmp_ctrl.core.kinematic import tracking_error
-from ssmp_ctrl.core.laws import LAWS, make_controller
-from ssmp_ctrl.core.model import side_torques
-from ssmp_ctrl.core.trajectory import DEFAULT_START_OFFSET, make_trajectory
-from ssmp_ctrl.params import Config, ConfigError, Friction, Platform
-from ssmp_ctrl.sim.plant import Plant, PlantState
-
-DIVERGENCE_BOUND_M = 10.0  # as `ssmp simulate`
-TRAJECTORIES = ("circle", "square", "figure8")
+from ssmp_ctrl.core.record import METRICS, tracking_figures
+from ssmp_ctrl.core.trajectory import CLOSED_TRAJECTORIES, DEFAULT_START_OFFSET, make_trajectory
+from ssmp_ctrl.output import ensure_out_dir, out_dir
+from ssmp_ctrl.params import LAWS, TRAJECTORIES, Config, ConfigError, Friction, Platform, ranged
+from ssmp_ctrl.sim.closed_loop import DIVERGENCE_BOUND_M, TRUE_COLUMNS, Sensing, run_closed_loop
 
 
 @dataclass(frozen=True)
@@ -92,11 +87,6 @@ DEFAULT_RANGES: dict[str, tuple[float, float]] = {
 }
 MISMATCH_RANGES = {k: DEFAULT_RANGES[k] for k in ("mass", "inertia", "mu", "f_r", "radius")}
 
-METRICS = (
-    "rms_position_error_m", "final_position_error_m", "max_position_error_m",
-    "final_abs_heading_error_rad", "final_abs_course_error_rad", "max_abs_torque_Nm",
-    "energy_J", "max_abs_lateral_slip_mps",
-)  # fmt: skip
 METRIC_LABELS = {
     "rms_position_error_m": "rms position error [m]",
     "final_position_error_m": "final position error [m]",
@@ -115,9 +105,7 @@ SCENARIO_FIELDS = tuple(f.name for f in dataclasses.fields(Scenario))
 RESULT_FIELDS = (*SCENARIO_FIELDS, "diverged", "diverged_at_s", "reason", *METRICS)  # + wall_s
 
 # Columns of the arrays `run_scenario(..., keep_series=True)` returns (true state).
-SERIES = ("t_s", "x_m", "y_m", "phi_rad", "x_d_m", "y_d_m", "phi_d_rad", "pos_err_m",
-          "heading_err_rad", "eta1_rad_s", "eta2_rad_s", "eta3_rad_s",
-          "tau1_Nm", "tau2_Nm", "tau3_Nm", "tau4_Nm")  # fmt: skip
+SERIES = TRUE_COLUMNS
 
 
 # ---------------------------------------------------------------------------- one run
@@ -140,8 +128,9 @@ def scenario_configs(sc: Scenario, base: Config | None = None) -> tuple[Config, 
 def run_scenario(
     sc: Scenario, keep_series: bool = False, bound_m: float = DIVERGENCE_BOUND_M
 ) -> dict:
-    """Run `sc`; its row of figures (`RESULT_FIELDS`), plus "series" (an array of the
-    `SERIES` columns, true state) when `keep_series`.
+    """Run `sc` in the offline closed loop (`ssmp_ctrl.sim.closed_loop.run_closed_loop`);
+    its row of figures (`RESULT_FIELDS`), plus "series" (an array of the `SERIES`
+    columns, true state) when `keep_series`.
 
     Each cycle k: the true state is measured (pose, η; η3 as the localization sees it,
     v_lat/r with the controller's r), noise added, the measurement queued; the controller
@@ -151,61 +140,28 @@ def run_scenario(
     cfg, plant_platform, plant_friction = scenario_configs(sc)
     traj = make_trajectory(sc.trajectory)
     dt = 1.0 / cfg.controller.rate_hz
-    ctl = make_controller(cfg.platform, cfg.controller, traj)
-    plant = Plant(plant_platform, plant_friction, cfg.plant.max_step_s)
     d0 = traj.at(0.0)
-    state = PlantState(d0.x + sc.offset_x, d0.y + sc.offset_y, d0.phi + sc.offset_phi)
-    rng = np.random.default_rng(sc.seed)
-    slip_scale = plant_platform.r / cfg.platform.r  # η3 measured as v_lat / r_controller
-    noisy = sc.noise_pos > 0 or sc.noise_phi > 0 or sc.noise_eta > 0
-    queue: deque[Measurement] = deque()
-    n = round(sc.duration_s / dt)
-    rows = np.full((n, len(SERIES)), np.nan)
-    reason = None
-    diverged_at = None
-    k_end = n
-    try:
-        for k in range(n):
-            t = k * dt
-            eta = state.eta
-            eta_m = (eta[0], eta[1], eta[2] * slip_scale)
-            if noisy:
-                e = rng.standard_normal(6)
-                m = Measurement(
-                    state.x + sc.noise_pos * e[0], state.y + sc.noise_pos * e[1],
-                    state.phi + sc.noise_phi * e[2],
-                    (eta_m[0] + sc.noise_eta * e[3], eta_m[1] + sc.noise_eta * e[4],
-                     eta_m[2] + sc.noise_eta * e[5]),
-                )  # fmt: skip
-            else:
-                m = Measurement(state.x, state.y, state.phi, eta_m)
-            queue.append(m)
-            if len(queue) > sc.delay + 1:
-                queue.popleft()
-            out = ctl.step(queue[0], t, dt)
-            d = out.desired
-            true = tracking_error(state.x, state.y, state.phi, d)
-            err = math.hypot(true.e_x, true.e_y)
-            rows[k] = (t, state.x, state.y, state.phi, d.x, d.y, d.phi, err, true.e_phi,
-                       *eta, *out.tau)  # fmt: skip
-            finite = math.isfinite(err) and all(map(math.isfinite, out.tau))
-            if not (finite and err <= bound_m):
-                reason = (
-                    f"position error {err:.3g} m passed {bound_m:g} m"
-                    if finite
-                    else "non-finite value"
-                )
-                diverged_at, k_end = t, k + 1
-                break
-            state = plant.advance(state, *side_torques(out.tau), dt)
-    except (ArithmeticError, ValueError) as exc:  # the plant or the law blew up
-        reason = f"{type(exc).__name__}: {exc}"
-        diverged_at, k_end = k * dt, k
-    rows = rows[:k_end]
+    sensing = Sensing(
+        noise_pos_m=sc.noise_pos, noise_phi_rad=sc.noise_phi, noise_eta_rad_s=sc.noise_eta,
+        delay_cycles=sc.delay, slip_scale=plant_platform.r / cfg.platform.r, seed=sc.seed,
+    )  # fmt: skip
+    run = run_closed_loop(
+        cfg, traj, sc.duration_s, (d0.x + sc.offset_x, d0.y + sc.offset_y, d0.phi + sc.offset_phi),
+        plant_platform=plant_platform, plant_friction=plant_friction, sensing=sensing,
+        bound_m=bound_m, keep_series=False, keep_true=True,
+        catch=(ArithmeticError, ValueError),  # the plant or the law blew up
+    )  # fmt: skip
+    rows = run.true_rows
+    assert rows is not None
+    reason = run.reason
+    if run.stop == "bound":
+        reason = f"position error {run.stop_error_m:.3g} m passed {bound_m:g} m"
+    elif run.stop == "non-finite":
+        reason = "non-finite value"
     result = {f: getattr(sc, f) for f in SCENARIO_FIELDS}
     result.update(
-        diverged=reason is not None,
-        diverged_at_s=diverged_at,
+        diverged=run.stop is not None,
+        diverged_at_s=run.stop_t_s,
         reason=reason,
         **figures(rows, dt, plant_platform),
         wall_s=time.perf_counter() - wall0,
@@ -216,30 +172,14 @@ def run_scenario(
 
 
 def figures(rows: np.ndarray, dt: float, p: Platform) -> dict[str, float]:
-    """The `METRICS` of a run's `SERIES` rows (NaN where there are none)."""
+    """The `METRICS` of a run's `SERIES` rows, those that are finite (NaN if none is)."""
     ok = rows[np.all(np.isfinite(rows), axis=1)]
     if len(ok) == 0:
         return {m: math.nan for m in METRICS}
     c = {name: ok[:, i] for i, name in enumerate(SERIES)}
-    tail = slice(len(ok) - max(1, len(ok) // 10), None)
+    eta = ok[:, SERIES.index("eta1_rad_s") : SERIES.index("eta3_rad_s") + 1]
     tau = ok[:, SERIES.index("tau1_Nm") : SERIES.index("tau4_Nm") + 1]
-    left = c["eta1_rad_s"] - p.b * c["eta2_rad_s"]
-    right = c["eta1_rad_s"] + p.b * c["eta2_rad_s"]
-    wheel = np.column_stack([left, left, right, right])  # θ̇_i = η1 ∓ b·η2
-    slip_angle = np.arctan2(c["eta3_rad_s"], c["eta1_rad_s"])  # velocity at φ − this
-    d_phi = c["heading_err_rad"] - slip_angle
-    course = np.abs((d_phi + np.pi) % (2 * np.pi) - np.pi)
-    pos = c["pos_err_m"]
-    return {
-        "rms_position_error_m": float(np.sqrt(np.mean(pos**2))),
-        "final_position_error_m": float(np.mean(pos[tail])),
-        "max_position_error_m": float(np.max(pos)),
-        "final_abs_heading_error_rad": float(np.mean(np.abs(c["heading_err_rad"][tail]))),
-        "final_abs_course_error_rad": float(np.mean(course[tail])),
-        "max_abs_torque_Nm": float(np.max(np.abs(tau))),
-        "energy_J": float(np.sum(np.abs(tau * wheel)) * dt),
-        "max_abs_lateral_slip_mps": float(np.max(np.abs(c["eta3_rad_s"])) * p.r),
-    }
+    return tracking_figures(c["pos_err_m"], c["heading_err_rad"], eta, tau, dt, p)
 
 
 # ---------------------------------------------------------------------------- scenarios
@@ -249,7 +189,7 @@ def random_scenarios(
     n: int,
     seed: int,
     laws: Sequence[str] = LAWS,
-    trajectories: Sequence[str] = TRAJECTORIES,
+    trajectories: Sequence[str] = CLOSED_TRAJECTORIES,
     duration_s: float = 20.0,
     ranges: dict[str, tuple[float, float]] | None = None,
     fixed: dict[str, float] | None = None,
@@ -289,7 +229,7 @@ def grid_scenarios(
     grid: dict[str, Sequence[float]],
     seed: int,
     laws: Sequence[str] = LAWS,
-    trajectories: Sequence[str] = TRAJECTORIES,
+    trajectories: Sequence[str] = CLOSED_TRAJECTORIES,
     duration_s: float = 20.0,
     group: str = "",
 ) -> list[Scenario]:
@@ -500,10 +440,19 @@ def _names(text: str, allowed: Sequence[str], what: str) -> list[str]:
 def add_sweep_arguments(p: argparse.ArgumentParser) -> None:
     """The options of `ssmp sweep`."""
     p.add_argument("--laws", default=",".join(LAWS), help="comma-separated (default: all)")
-    p.add_argument("--trajectories", default=",".join(TRAJECTORIES), help="comma-separated")
-    p.add_argument("--duration", type=float, default=20.0, help="seconds per run (default 20)")
-    p.add_argument("--samples", type=int, default=8, help="random samples (default 8)")
-    p.add_argument("--seed", type=int, default=0, help="of the samples and the noise")
+    p.add_argument("--trajectories", default=",".join(CLOSED_TRAJECTORIES), help="comma-separated")
+    p.add_argument(
+        "--duration",
+        type=ranged(float, 0.0, 3600.0, low_open=True, unit=" s"),
+        default=20.0,
+        help="seconds per run, ≤ 3600 (default 20)",
+    )
+    p.add_argument(
+        "--samples", type=ranged(int, 1, 100_000), default=8, help="random samples (default 8)"
+    )
+    p.add_argument(
+        "--seed", type=ranged(int, 0, 2**63 - 1), default=0, help="of the samples and the noise"
+    )
     p.add_argument(
         "--ranges",
         choices=("all", "mismatch", "none"),
@@ -531,16 +480,18 @@ def add_sweep_arguments(p: argparse.ArgumentParser) -> None:
         metavar="KEY=V1,V2,...",
         help="a grid instead of random samples: the product of all --grid axes",
     )
-    p.add_argument("--workers", type=int, help="local processes (default: all cores)")
+    p.add_argument(
+        "--workers", type=ranged(int, 1, 1024), help="local processes (default: all cores)"
+    )
     p.add_argument("--dask", metavar="ADDRESS", help="submit to this Dask scheduler instead")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--out", type=Path, default=Path("out/sweep"), help="sweep.csv, sweep.md")
+    p.add_argument("--out", type=out_dir, default=Path("out/sweep"), help="sweep.csv, sweep.md")
 
 
 def scenarios_from_args(args: argparse.Namespace) -> tuple[list[Scenario], str]:
     """The runs `ssmp sweep` asks for, and a sentence saying how they were made."""
     laws = _names(args.laws, LAWS, "--laws")
-    trajs = _names(args.trajectories, ("circle", "square", "figure8", "line"), "--trajectories")
+    trajs = _names(args.trajectories, TRAJECTORIES, "--trajectories")
     if not (args.duration > 0 and math.isfinite(args.duration)):
         raise ConfigError(f"command line: --duration must be positive (got {args.duration})")
     fixed = {}
@@ -586,6 +537,7 @@ def scenarios_from_args(args: argparse.Namespace) -> tuple[list[Scenario], str]:
 def cmd_sweep(args: argparse.Namespace) -> int:
     """`ssmp sweep`: run the scenarios, write sweep.csv and sweep.md, print the table."""
     scenarios, how = scenarios_from_args(args)
+    ensure_out_dir(args.out)
     how += " Scales multiply the plant's parameter; the controller keeps the nominal one."
     t0 = time.perf_counter()
     rows = run_sweep(scenarios, args.workers, args.dask, progress=not args.no_progress)

@@ -16,9 +16,9 @@ from pathlib import Path
 import can
 
 from ssmp_ctrl.errors import BusError
-from ssmp_ctrl.params import Bus
+from ssmp_ctrl.params import Bus, ranged
 
-UDP_GROUP = "239.74.163.2"  # python-can's default IPv4 group; loopback only (TTL 1)
+UDP_GROUP = "239.74.163.2"  # python-can's default IPv4 group (tests/test_sil.py); TTL 1
 UDP_PORT = 43113
 VIRTUAL_CHANNEL = "ssmp"
 
@@ -28,14 +28,16 @@ def add_bus_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--bus", help="shorthand: auto, virtual, udp, vcan0, can0")
     g.add_argument("-i", "--interface", help="python-can interface, e.g. socketcan, pcan, kvaser")
     g.add_argument("-c", "--channel", help="python-can channel, e.g. can0")
-    g.add_argument("-b", "--bitrate", type=int, help="bit rate in bit/s")
+    g.add_argument("-b", "--bitrate", type=ranged(int, 1000, 10_000_000), help="bit rate in bit/s")
     g.add_argument("--fd", action="store_true", default=None, help="CAN FD")
-    g.add_argument("--port", type=int, help=f"udp_multicast port (default {UDP_PORT})")
+    g.add_argument(
+        "--port", type=ranged(int, 1, 65535), help=f"udp_multicast port (default {UDP_PORT})"
+    )
 
 
 def bus_from_args(base: Bus, args: argparse.Namespace) -> Bus:
     """The [bus] table of the config with the command-line options applied on top."""
-    return Bus(
+    return Bus(  # each value checked by its argparse type above, or by the config
         bus=args.bus if args.bus is not None else base.bus,
         interface=args.interface or base.interface,
         channel=args.channel or base.channel,
@@ -70,6 +72,34 @@ def resolve(b: Bus) -> dict:
     return kwargs
 
 
+def bus_channel(kwargs: dict) -> str:
+    """The channel a bus opened with `kwargs` is on, as python-can resolves it (its config
+    file and environment fill in what `kwargs` leaves out): the name logs give frames."""
+    channel = kwargs.get("channel")
+    if channel is None:
+        try:
+            channel = can.util.load_config(config=dict(kwargs)).get("channel")
+        except (can.CanError, ValueError, ImportError, NotImplementedError):
+            channel = None
+    return str(channel) if channel is not None else "can0"
+
+
+SIMULATED_INTERFACES = ("virtual", "udp_multicast")
+
+
+def is_simulated(kwargs: dict) -> bool:
+    """The bus `resolve` describes reaches no real drive: python-can's `virtual` or
+    `udp_multicast` (loopback), or a SocketCAN interface without a device behind it
+    (vcan). Anything else, python-can's own configuration included, may be a robot."""
+    interface = kwargs.get("interface")
+    if interface in SIMULATED_INTERFACES:
+        return True
+    if interface == "socketcan" and kwargs.get("channel"):
+        net = Path("/sys/class/net") / str(kwargs["channel"])
+        return net.exists() and not (net / "device").exists()
+    return False
+
+
 def open_bus(b: Bus) -> can.BusABC:
     """Open the bus described by `b`, with a one-line error when that fails."""
     kwargs = resolve(b)
@@ -78,7 +108,7 @@ def open_bus(b: Bus) -> can.BusABC:
     can_log.setLevel(logging.ERROR)  # a half-built bus logs "not properly shut down" on its way
     try:
         return can.Bus(**kwargs)
-    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
+    except Exception as exc:  # each interface fails its own way (TypeError without a channel…)
         where = ", ".join(f"{k}={v}" for k, v in kwargs.items()) or "python-can's configuration"
         hint = ""
         if kwargs.get("interface") == "socketcan":

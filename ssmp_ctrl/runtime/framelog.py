@@ -9,17 +9,26 @@ the writer into a large in-memory buffer, and hands that buffer to the OS at mos
 leaves a text log readable up to its last flush, whole lines only. (No writer thread:
 under the GIL a thread formatting frames would delay the loop itself.) BLF keeps
 python-can's own container buffering: readable after a clean stop only.
+
+Each cycle's batch is written in timestamp order, so the log is in timestamp order as
+far as the cycles are: a frame that arrived while a cycle computed is read, and written,
+with the next cycle (`replay --check` needs each frame with the cycle that read it), so
+it can precede the previous cycle's last sent frames by at most that cycle's compute
+time. Every frame carries the bus's channel. The times of an `.asc` log are relative
+to its first frame throughout: a frame stamped before it (none, unless a flood left the
+receive queue full) is written at that time and counted in `clamped`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 
 import can
 from can.io.logger import MESSAGE_WRITERS
-from can.util import channel2int
 
+from ssmp_ctrl.errors import SsmpError
 from ssmp_ctrl.params import ConfigError
 
 # python-can formats that keep each frame's direction, which `replay --check` needs.
@@ -34,77 +43,148 @@ def check_log_path(path: Path) -> None:
     if path.suffix.lower() not in SUFFIXES:
         formats = ", ".join(SUFFIXES)
         raise ConfigError(f"{path}: a frame log is {formats} (formats that keep the direction)")
+    if path.parent != Path() and not path.parent.is_dir():
+        raise ConfigError(f"{path}: no directory {path.parent} to write the frame log in")
+    if path.is_dir():
+        raise ConfigError(f"{path}: is a directory, not a frame log")
+
+
+class FrameLogError(SsmpError):
+    """The frame log cannot be written (a full disk, a missing directory); one line."""
 
 
 class FrameLog:
-    """Keep `rx`/`tx` frames during a cycle; `write_cycle` formats them, flushing on a timer."""
+    """Keep `rx`/`tx` frames during a cycle; `write_cycle` formats them, flushing on a timer.
+
+    A write that fails (OSError) raises `FrameLogError` once and leaves the log off:
+    `error` says why, and the frames after it are not kept."""
 
     def __init__(
         self, path: Path, channel: str = "can0", flush_interval_s: float = FLUSH_INTERVAL_S
     ):
         check_log_path(path)
         self.path = path
-        self.channel: str | None = channel
+        self.channel = _writable_channel(path, channel)
         self.flush_interval_s = flush_interval_s
-        suffix = path.suffix.lower()
-        if suffix in TEXT_SUFFIXES:
-            self._file = path.open("w", buffering=_BUFFER_BYTES, encoding="utf-8")
-            self._writer = MESSAGE_WRITERS[suffix](file=self._file)
-        else:
-            self._file = None
-            self._writer = can.Logger(str(path))
-            number = channel2int(channel)
-            if number is None or not 0 <= number < 0xFFFF:  # BLF numbers channels in 16 bits
-                self.channel = None  # the writer's own channel (1)
+        self.error: str | None = None
+        self._file = None
+        try:
+            suffix = path.suffix.lower()
+            if suffix in TEXT_SUFFIXES:
+                self._file = path.open("w", buffering=_BUFFER_BYTES, encoding="utf-8")
+                self._writer = MESSAGE_WRITERS[suffix](file=self._file)
+            else:
+                self._writer = can.Logger(str(path))
+        except OSError as exc:
+            raise FrameLogError(f"{path}: cannot write the frame log: {_why(exc)}") from None
         # received messages (fresh objects) or snapshots of sent ones:
         # (timestamp, arbitration_id, data, is_extended_id, is_fd, bitrate_switch)
         self._pending: list[can.Message | tuple] = []
         self._scratch = can.Message(is_rx=False, channel=self.channel)  # formats the snapshots
         self._unflushed_since: float | None = None  # monotonic time of the oldest unflushed
+        self._closed = False
+        self._first_s: float | None = None  # timestamp of the first frame written
+        self.clamped = 0  # frames stamped before the first one, written at its time
         self.flushes = 0
 
     def rx(self, msg: can.Message) -> None:
-        self._pending.append(msg)
+        if self.error is None:
+            self._pending.append(msg)
 
     def tx(self, msg: can.Message, timestamp: float) -> None:
-        self._pending.append(
-            (timestamp, msg.arbitration_id, bytes(msg.data), msg.is_extended_id,
-             msg.is_fd, msg.bitrate_switch)
-        )  # fmt: skip
+        if self.error is None:
+            self._pending.append(
+                (timestamp, msg.arbitration_id, bytes(msg.data), msg.is_extended_id,
+                 msg.is_fd, msg.bitrate_switch)
+            )  # fmt: skip
 
     def write_cycle(self, now_s: float | None = None) -> None:
-        """Format what the cycle collected; flush if the oldest unflushed frame is due."""
+        """Format what the cycle collected (in timestamp order); flush if the oldest
+        unflushed frame is due."""
+        if self.error is not None:
+            return
         now_s = time.monotonic() if now_s is None else now_s
-        if self._pending:
-            write, scratch, channel = self._writer.on_message_received, self._scratch, self.channel
-            for item in self._pending:
-                if isinstance(item, tuple):
-                    m = scratch
-                    (m.timestamp, m.arbitration_id, m.data, m.is_extended_id,
-                     m.is_fd, m.bitrate_switch) = item  # fmt: skip
-                    m.dlc = len(m.data)
-                else:
-                    m = item
-                    m.is_rx = True
-                    m.channel = channel
-                write(m)
-            self._pending.clear()
-            if self._unflushed_since is None:
-                self._unflushed_since = now_s
-        if (
-            self._unflushed_since is not None
-            and now_s - self._unflushed_since >= self.flush_interval_s
-        ):
-            self.flush()
+        pending = self._pending
+        try:
+            if pending:
+                pending.sort(key=_stamp)
+                write, scratch = self._writer.on_message_received, self._scratch
+                channel = self.channel
+                if self._first_s is None:
+                    self._first_s = _stamp(pending[0])
+                first = self._first_s
+                for item in pending:
+                    if isinstance(item, tuple):
+                        m = scratch
+                        (m.timestamp, m.arbitration_id, m.data, m.is_extended_id,
+                         m.is_fd, m.bitrate_switch) = item  # fmt: skip
+                        m.dlc = len(m.data)
+                    else:
+                        m = item
+                        m.is_rx = True
+                        m.channel = channel
+                    if m.timestamp < first:
+                        m.timestamp = first
+                        self.clamped += 1
+                    write(m)
+                if self._unflushed_since is None:
+                    self._unflushed_since = now_s
+            if (
+                self._unflushed_since is not None
+                and now_s - self._unflushed_since >= self.flush_interval_s
+            ):
+                self._flush()
+        except OSError as exc:
+            self.error = f"{self.path}: cannot write the frame log: {_why(exc)}"
+            raise FrameLogError(self.error) from None
+        finally:
+            pending.clear()
 
     def flush(self) -> None:
         """Hand everything written so far to the OS."""
+        if self.error is not None:
+            return
+        try:
+            self._flush()
+        except OSError as exc:
+            self.error = f"{self.path}: cannot write the frame log: {_why(exc)}"
+            raise FrameLogError(self.error) from None
+
+    def _flush(self) -> None:
         if self._file is not None:
             self._file.flush()
         self._unflushed_since = None
         self.flushes += 1
 
     def close(self) -> None:
-        self.write_cycle()
-        self.flush()
-        self._writer.stop()
+        """Write what is left and close; never raises (a failure is kept in `error`)."""
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(FrameLogError):
+            self.write_cycle()
+            self.flush()
+        try:
+            self._writer.stop()
+        except OSError as exc:
+            if self.error is None:
+                self.error = f"{self.path}: cannot write the frame log: {_why(exc)}"
+
+
+def _why(exc: OSError) -> str:
+    return exc.strerror or str(exc)
+
+
+def _stamp(item: can.Message | tuple) -> float:
+    return item[0] if isinstance(item, tuple) else item.timestamp
+
+
+def _writable_channel(path: Path, channel: str) -> str | None:
+    """The channel as the format can hold it: .asc and .blf number channels (python-can
+    takes the name's trailing digits, can0 → 1); a name whose number does not fit a
+    BLF channel (16 bits) is left to the writer's default channel 1."""
+    if path.suffix.lower() in (".asc", ".blf"):
+        number = can.util.channel2int(channel)
+        if number is None or not 0 <= number < 0xFFFF:
+            return None
+    return channel

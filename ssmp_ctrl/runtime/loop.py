@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import time
-from array import array
+from collections import deque
 from dataclasses import dataclass, field
 
 import can
@@ -23,6 +23,8 @@ from ssmp_ctrl.protocol.frames import ControllerState, SsmpProtocol, StopReason
 from ssmp_ctrl.runtime.cycle import ControlCycle
 from ssmp_ctrl.runtime.framelog import FrameLog
 from ssmp_ctrl.runtime.gc_policy import GcDiscipline
+from ssmp_ctrl.runtime.percentiles import Durations
+from ssmp_ctrl.runtime.series import StreamedSeries
 
 SPIN_S = 2e-4  # busy-wait this last stretch before a deadline
 MAX_DRAIN = 256  # frames read per cycle at most, so a flood cannot stall the loop
@@ -30,26 +32,77 @@ STOP_CYCLES = 3  # cycles of zero torque + disable before STOPPED
 HEARTBEAT_HZ = 10.0
 
 
+ECHO_WINDOW_S = 1.0  # a frame we sent comes back as an echo within this, or never
+
+
 class TxTap:
     """The bus as the driver sees it: every frame sent is timestamped, counted and logged.
 
-    A failed send is retried once within the cycle; the second failure propagates."""
+    A failed send is retried once within the cycle; the second failure propagates.
+    `is_echo` tells our own frames coming back (udp_multicast returns every frame to
+    its sender; python-can marks the echoes of other interfaces `is_rx = False`).
+    A failed send is retried once within the cycle; the second failure propagates, except
+    while `tolerant` (the stop path): then it is counted in `failed` and the caller
+    carries on with the next frame."""
 
     def __init__(self, bus: can.BusABC, log: FrameLog | None):
         self.bus = bus
         self.log = log
         self.sent = 0
+        self.echoes = 0  # own frames received back, neither read nor logged
+        self._unechoed: dict[tuple[int, bytes], deque[float]] = {}  # key → send stamps
+        self._sent_at: deque[tuple[float, tuple[int, bytes]]] = deque()
+        self.failed = 0  # sends given up while tolerant
+        self.tolerant = False
+        self.last_error: str | None = None
+        self.last_sent: dict[int, can.Message] = {}  # while tolerant: ID -> last frame out
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        log = self.log
-        stamp = time.time() if log is not None else 0.0  # only the log needs the wall clock
+        stamp = time.time()
         try:
-            self.bus.send(msg, timeout)
-        except can.CanError:
-            self.bus.send(msg, timeout)
+            try:
+                self.bus.send(msg, timeout)
+            except can.CanError:
+                self.bus.send(msg, timeout)
+        except can.CanError as exc:
+            if not self.tolerant:
+                raise
+            self.failed += 1
+            self.last_error = str(exc)
+            return
         self.sent += 1
-        if log is not None:
-            log.tx(msg, stamp)
+        key = (msg.arbitration_id, bytes(msg.data))
+        stamps = self._unechoed.get(key)
+        if stamps is None:
+            stamps = self._unechoed[key] = deque()
+        stamps.append(stamp)
+        self._sent_at.append((stamp, key))
+        if self.tolerant:  # a copy: a driver may reuse its message objects
+            self.last_sent[msg.arbitration_id] = can.Message(
+                arbitration_id=msg.arbitration_id,
+                data=bytes(msg.data),
+                is_extended_id=msg.is_extended_id,
+            )
+        if self.log is not None:
+            self.log.tx(msg, stamp)
+
+    def is_echo(self, msg: can.Message) -> bool:
+        """True (and counted) if `msg` is one of our sent frames coming back."""
+        sent_at, unechoed = self._sent_at, self._unechoed
+        old = time.time() - ECHO_WINDOW_S
+        while sent_at and sent_at[0][0] < old:  # never echoed (no echoing bus): forget
+            stamp, key = sent_at.popleft()
+            stamps = unechoed.get(key)
+            if stamps and stamps[0] <= stamp:
+                stamps.popleft()
+            if stamps is not None and not stamps:
+                del unechoed[key]
+        stamps = unechoed.get((msg.arbitration_id, bytes(msg.data)))
+        if not stamps:  # not a frame of ours (SocketCAN marks every frame of this host,
+            return False  # another process's too, is_rx = False: that is no echo)
+        stamps.popleft()  # the oldest send of these bytes: echoes come in order
+        self.echoes += 1
+        return True
 
 
 @dataclass
@@ -60,21 +113,27 @@ class LoopStats:
     overruns: int = 0
     frames_in: int = 0
     frames_out: int = 0
-    lateness_s: array = field(default_factory=lambda: array("d"))
-    compute_s: array = field(default_factory=lambda: array("d"))
+    recv_errors: int = 0  # receives that raised (a datagram that is no frame…): discarded
+    max_feedback_age_s: float = 0.0  # oldest wheel feedback a torque was computed from
+    max_stall_s: float = 0.0  # real-time: the longest the loop was late (a cycle's lateness)
+    stalls: int = 0  # lateness beyond the feedback timeout: torque held until fresh feedback
+    # constant memory, whatever the run's length (runtime/percentiles.py)
+    lateness_s: Durations = field(default_factory=Durations)
+    compute_s: Durations = field(default_factory=Durations)
 
     def as_dict(self) -> dict:
-        def pct(a: array, q: float) -> float | None:
-            if not a:
-                return None
-            s = sorted(a)
-            return s[min(len(s) - 1, int(q / 100 * len(s)))] * 1e6
+        def pct(a: Durations, q: float) -> float | None:
+            return a.percentile(q)
 
         return {
             "cycles": self.cycles,
             "overruns": self.overruns,
             "frames_in": self.frames_in,
             "frames_out": self.frames_out,
+            "recv_errors": self.recv_errors,
+            "max_feedback_age_ms": self.max_feedback_age_s * 1e3,
+            "max_stall_ms": self.max_stall_s * 1e3,
+            "stalls": self.stalls,
             "lateness_us": {q: pct(self.lateness_s, v) for q, v in _PCTS.items()},
             "compute_us": {q: pct(self.compute_s, v) for q, v in _PCTS.items()},
         }
@@ -95,11 +154,15 @@ class Event:
 
 
 MAX_EVENTS = 1000  # kept in summary.json; more are counted only
+_DISCARDED = can.Message()  # what `_recv` returns for a receive that raised
+# After a stall (events "held" … "revalidated"; `replay --check` replays them from summary.json)
+REVALIDATED_LOC_DROPPED = "fresh feedback from every wheel; the localization sample was older"
 
 
 @dataclass(frozen=True)
-class _Stop:
-    """How a run ends: the final state, why, and the wheel concerned (0–3) if one is."""
+class Stop:
+    """How a run ends (`ControlLoop.step`'s answer): the final state, why, and the wheel
+    concerned (0–3) if one is."""
 
     state: ControllerState
     reason: StopReason
@@ -107,8 +170,8 @@ class _Stop:
     wheel: int | None = None
 
 
-def _fault(reason: StopReason, message: str, wheel: int | None = None) -> _Stop:
-    return _Stop(ControllerState.FAULT, reason, message, wheel)
+def _fault(reason: StopReason, message: str, wheel: int | None = None) -> Stop:
+    return Stop(ControllerState.FAULT, reason, message, wheel)
 
 
 @dataclass
@@ -117,13 +180,17 @@ class LoopResult:
     reason: StopReason
     message: str
     stats: LoopStats
-    series: TimeSeries
+    series: TimeSeries | StreamedSeries
     events: list[Event]
     events_dropped: int
 
 
 class LockstepTimeoutError(RuntimeError):
     pass
+
+
+class ReceiveFailedError(RuntimeError):
+    """Receives failed `safety.max_bad_frames` times in a row: the bus is gone."""
 
 
 class ControlLoop:
@@ -141,6 +208,7 @@ class ControlLoop:
         lockstep: bool = False,
         lockstep_timeout_s: float = 1.0,
         log: FrameLog | None = None,
+        series: StreamedSeries | None = None,
     ):
         self.cfg = cfg
         self.bus = bus
@@ -155,7 +223,10 @@ class ControlLoop:
         self.period_s = 1.0 / cfg.controller.rate_hz
         self.state = ControllerState.INIT
         self.stats = LoopStats()
-        self.series = TimeSeries(cfg.platform.r)
+        # where the rows go: `session` streams them to timeseries.csv (runtime/series.py)
+        self.series: TimeSeries | StreamedSeries = (
+            TimeSeries(cfg.platform.r) if series is None else series
+        )
         self._own_ids = {c.frame_id for c in protocol.torque} | {
             protocol.sync.frame_id,
             protocol.heartbeat.frame_id,
@@ -166,9 +237,15 @@ class ControlLoop:
         self._k = 0  # cycle index since start
         self.events: list[Event] = []
         self.events_dropped = 0
-        self.shutdown_errors: list[str] = []  # CAN errors while sending the stop frames
+        self.shutdown_errors: list[str] = []  # distinct CAN errors while sending the stop frames
+        self.shutdown: dict = {}  # what the stop path got out (`_shutdown`)
         self._deadline = 0.0
         self.gc = GcDiscipline()  # frozen and young-only collection while RUNNING
+        self._run_start_k: int | None = None  # the cycle that entered RUNNING
+        self._prev_k = 0  # the cycle of the last update
+        self._resumed_s: float | None = None  # real-time: when the loop resumed from a stall
+        self._recv_errors_in_row = 0
+        self._wall_to_mono = 0.0  # real-time: monotonic − wall clock, set at each read
         self._following_start: tuple[float, float] | None = None  # (m, rad) at RUNNING
 
     def request_stop(self, reason: StopReason, message: str) -> None:
@@ -179,18 +256,19 @@ class ControlLoop:
     # --- the run ----------------------------------------------------------------------
     def run(self) -> LoopResult:
         # What stands if a BaseException (KeyboardInterrupt, SystemExit) escapes.
-        stop = _Stop(ControllerState.FAULT, StopReason.SIGNAL, "interrupted")
+        stop = Stop(ControllerState.FAULT, StopReason.SIGNAL, "interrupted")
         try:
             self.gc.start()  # start-up is over: collect, freeze, young generations only
-            self._set_state(ControllerState.ENABLING)
             stop = self._cycles()
         except LockstepTimeoutError as exc:
-            stop = _Stop(ControllerState.FAULT, StopReason.FEEDBACK_TIMEOUT, str(exc))
-        except can.CanError as exc:  # a send failed twice (TxTap), or a receive failed
-            stop = _Stop(ControllerState.FAULT, StopReason.SEND_FAILED, f"CAN: {exc}")
+            stop = Stop(ControllerState.FAULT, StopReason.FEEDBACK_TIMEOUT, str(exc))
+        except ReceiveFailedError as exc:
+            stop = Stop(ControllerState.FAULT, StopReason.RECV_FAILED, str(exc))
+        except can.CanError as exc:  # a send failed twice (TxTap)
+            stop = Stop(ControllerState.FAULT, StopReason.SEND_FAILED, f"CAN: {exc}")
         except Exception as exc:  # a bug must still stop the robot
             message = f"exception in cycle {self._k}: {type(exc).__name__}: {exc}"
-            stop = _Stop(ControllerState.FAULT, StopReason.EXCEPTION, message)
+            stop = Stop(ControllerState.FAULT, StopReason.EXCEPTION, message)
         finally:
             self.gc.stop()
             stop_k = self._k
@@ -209,51 +287,111 @@ class ControlLoop:
         else:
             self.events_dropped += 1
 
-    def _cycles(self) -> _Stop:
-        cyc, drv, dt = self.cycle, self.driver, self.period_s
-        enable_deadline = self.cfg.drives.enable_timeout_s
-        run_start_k: int | None = None
-        prev_k = 0
+    # --- one cycle at a time (what `run` does, for benchmarks and tests) ----------------
+    def begin(self) -> None:
+        """Enter ENABLING (a heartbeat is sent) and start the deadline grid now.
+
+        `run` calls it once; a caller stepping the loop itself calls it before the first
+        `step`."""
+        self._set_state(ControllerState.ENABLING)
+        self._run_start_k = None
+        self._prev_k = 0
         self._deadline = time.monotonic()
-        while True:
-            start = self._wait_for_cycle()
-            self._read()
-            if self._stop_request is not None:
-                return _Stop(ControllerState.STOPPED, *self._stop_request)
-            if cyc.estop_active:
-                return _Stop(ControllerState.ESTOP, StopReason.ESTOP, "E-stop frame received")
-            if run_start_k is None:  # ENABLING
-                if drv.ready():
-                    run_start_k = prev_k = self._k
-                    self._set_state(ControllerState.RUNNING)
-                elif self._k * dt > enable_deadline:
-                    message = f"drives not enabled within {enable_deadline:g} s: "
-                    return _Stop(
-                        ControllerState.FAULT,
-                        StopReason.DRIVE_FAULT,
-                        message + self._wheel_report(),
-                    )
-                else:
-                    drv.enable()
+
+    def restart_clock(self) -> None:
+        """A fresh deadline grid, one period from now: the next `step` waits that long.
+
+        For a caller that paused between steps; `run` never pauses, so never needs it."""
+        self._deadline = time.monotonic() + self.period_s
+
+    def step(self, paced: bool = True, phases_ns: list[int] | None = None) -> Stop | None:
+        """One cycle, exactly as `run` runs it: the `Stop` that ends the run, or None.
+
+        Waits for the cycle's deadline (real-time mode), drains and decodes the received
+        frames (lockstep: first waits for the plant's answer to the last SYNC), then
+        ENABLING → RUNNING, or in RUNNING the watchdogs, `ControlCycle.update`, the torque
+        set-points and the time-series row; the SYNC, the heartbeat when due and the
+        statistics end it. `paced=False` runs it back to back: no wait for a deadline and
+        no deadline bookkeeping (no lateness, no overruns). With `phases_ns`, a RUNNING
+        cycle appends six `time.perf_counter_ns()` stamps to it: before the drain, after
+        it, after the update, after the set-points and row, after the SYNC and heartbeat
+        (the end of the compute time), after the slack work (frame log, young GC). A returned
+        `Stop` leaves the drives as they are: `run` (or the caller) shuts them down.
+        Raises what `run` catches (CAN errors, a lockstep time-out, bugs)."""
+        cyc, drv, dt = self.cycle, self.driver, self.period_s
+        start = self._wait_for_cycle() if paced else time.monotonic()
+        if phases_ns is not None:
+            stamps = [time.perf_counter_ns()]
+        self._read()
+        if phases_ns is not None:
+            stamps.append(time.perf_counter_ns())
+        if self._stop_request is not None:
+            return Stop(ControllerState.STOPPED, *self._stop_request)
+        if cyc.estop_active:
+            return Stop(ControllerState.ESTOP, StopReason.ESTOP, "E-stop frame received")
+        if self._run_start_k is None:  # ENABLING
+            self._resumed_s = None  # no torque yet: the feedback checks decide below
+            if drv.ready():
+                self._run_start_k = self._prev_k = self._k
+                self._set_state(ControllerState.RUNNING)
+            elif self._k * dt > self.cfg.drives.enable_timeout_s:
+                message = f"drives not enabled within {self.cfg.drives.enable_timeout_s:g} s: "
+                return Stop(
+                    ControllerState.FAULT,
+                    StopReason.DRIVE_FAULT,
+                    message + self._wheel_report(),
+                )
+            else:
+                drv.enable()
+                cyc.hold()
+        running = self._run_start_k is not None
+        if running:
+            if self._resumed_s is not None:  # after a stall: fresh feedback first
+                fault = self._revalidate()
+                if fault is not None:
+                    return fault
+                if self._resumed_s is not None:
+                    self._event("held", None, "zero torque: no fresh feedback since the stall")
+                    drv.write((0.0, 0.0, 0.0, 0.0), True)
                     cyc.hold()
-            if run_start_k is not None:
-                fault = self._check_feedback(self._k * dt if self.lockstep else start)
+                    self._end_cycle(start, paced)
+                    return None
+            fault = self._check_feedback(self._k * dt if self.lockstep else time.monotonic())
+            if fault is not None:
+                return fault
+            t = (self._k - self._run_start_k) * dt
+            if t > self.duration_s - 0.5 * dt:  # t in [0, duration)
+                return Stop(ControllerState.STOPPED, StopReason.NONE, "trajectory completed")
+            m, out = cyc.update(t, max(1, self._k - self._prev_k) * dt)
+            self._prev_k = self._k
+            if not all(map(math.isfinite, (*out.tau, m.x, m.y, m.phi, *m.eta))):
+                message = f"non-finite measurement or torque at t = {t:.3f} s"
+                return Stop(ControllerState.FAULT, StopReason.NON_FINITE, message)
+            fault = self._check_following(out, t)
+            if fault is not None:
+                return fault
+            if not self.lockstep:  # the feedback as old as it is when the torque goes out
+                fault = self._check_feedback(time.monotonic())
                 if fault is not None:
                     return fault
-                t = (self._k - run_start_k) * dt
-                if t > self.duration_s - 0.5 * dt:  # t in [0, duration)
-                    return _Stop(ControllerState.STOPPED, StopReason.NONE, "trajectory completed")
-                m, out = cyc.update(t, max(1, self._k - prev_k) * dt)
-                prev_k = self._k
-                if not all(map(math.isfinite, (*out.tau, m.x, m.y, m.phi, *m.eta))):
-                    message = f"non-finite measurement or torque at t = {t:.3f} s"
-                    return _Stop(ControllerState.FAULT, StopReason.NON_FINITE, message)
-                fault = self._check_following(out, t)
-                if fault is not None:
-                    return fault
-                drv.write(out.tau, True)
-                self.series.append(t, m, out)
-            self._end_cycle(start)
+            if phases_ns is not None:
+                stamps.append(time.perf_counter_ns())
+            drv.write(out.tau, True)
+            self.series.append(t, m, out)
+            if phases_ns is not None:
+                stamps.append(time.perf_counter_ns())
+        self._end_cycle(start, paced, stamps if running and phases_ns is not None else None)
+        if running and phases_ns is not None:
+            stamps.append(time.perf_counter_ns())
+            phases_ns.extend(stamps)
+        return None
+
+    def _cycles(self) -> Stop:
+        self.begin()
+        while True:
+            stop = self.step()
+            if stop is not None:
+                return stop
 
     def _wait_for_cycle(self) -> float:
         """Real-time: sleep to the deadline; lockstep: nothing to wait for here."""
@@ -265,13 +403,54 @@ class ControlLoop:
         while time.monotonic() < self._deadline:
             pass
         start = time.monotonic()
-        self.stats.lateness_s.append(start - self._deadline)
+        self._late(start - self._deadline)
         return start
+
+    def _late(self, late_s: float, record: bool = True) -> None:
+        """Lateness of a cycle: recorded; beyond the feedback timeout it is a stall, and
+        the next RUNNING cycle faults rather than send torque computed across it."""
+        if record:
+            self.stats.lateness_s.append(late_s)
+        self.stats.max_stall_s = max(self.stats.max_stall_s, late_s)
+        if late_s > self.cfg.drives.feedback_timeout_s:
+            self._resumed_s = time.monotonic()
+            self.stats.stalls += 1
+            self._event("stall", None, f"loop {late_s * 1e3:.0f} ms late: torque held")
+
+    def _revalidate(self) -> Stop | None:
+        """After a stall: no torque until every wheel's feedback arrived after the loop
+        resumed (`_resumed_s` cleared); FAULT if that takes the feedback timeout."""
+        resumed, limit = self._resumed_s, self.cfg.drives.feedback_timeout_s
+        assert resumed is not None
+        wheels = self.driver.wheels
+        if all(w.received_s is not None and w.received_s >= resumed for w in wheels):
+            self._resumed_s = None
+            seen = self.cycle.loc_received_s
+            if seen is not None and seen < resumed:  # it waited in the queue: no pose now
+                self.cycle.forget_localization()
+                self._event("revalidated", None, REVALIDATED_LOC_DROPPED)
+            else:
+                self._event("revalidated", None, "fresh feedback from every wheel")
+            return None
+        waited = time.monotonic() - resumed
+        if waited > limit:
+            stale = next(
+                i for i, w in enumerate(wheels) if w.received_s is None or w.received_s < resumed
+            )
+            message = (
+                f"{self._wheel(stale)}: no fresh feedback {waited * 1e3:.1f} ms after a stall "
+                f"(limit {limit * 1e3:g} ms)"
+            )
+            return _fault(StopReason.FEEDBACK_TIMEOUT, message, stale)
+        return None
 
     def _read(self) -> None:
         """Drain the receive queue; in lockstep, first wait for the plant's full answer."""
-        recv, read, own = self.bus.recv, self.cycle.read, self._own_ids
+        recv, read, own = self._recv, self.cycle.read, self._own_ids
         now = self._k * self.period_s if self.lockstep else time.monotonic()
+        # python-can stamps frames on the wall clock (virtual: at send; udp_multicast,
+        # socketcan: the kernel's receive time): mapped onto the loop's monotonic clock.
+        self._wall_to_mono = 0.0 if self.lockstep else now - time.time()
         if self.lockstep and self._k > 0:
             want = self._k & 0xF
             give_up = time.monotonic() + self.lockstep_timeout_s
@@ -285,19 +464,41 @@ class ControlLoop:
                         f"{self.lockstep_timeout_s:g} s: missing {self._missing(want)}"
                     )
                 msg = recv(min(remaining, 0.05))
-                if msg is not None and msg.arbitration_id not in own:
+                if msg is not None and msg is not _DISCARDED and msg.arbitration_id not in own:
                     self._rx(msg, read, now)
         for _ in range(MAX_DRAIN):
             msg = recv(0.0)
             if msg is None:
                 break
-            if msg.arbitration_id not in own:
+            if msg is not _DISCARDED and msg.arbitration_id not in own:
                 self._rx(msg, read, now)
 
+    def _recv(self, timeout: float) -> can.Message | None:
+        """One receive; a receive error (a datagram that is no frame, a driver hiccup) is
+        a discarded frame, counted; `safety.max_bad_frames` in a row: the bus is gone."""
+        try:
+            msg = self.bus.recv(timeout)
+        except can.CanError as exc:
+            self.stats.recv_errors += 1
+            self._recv_errors_in_row += 1
+            self._event("discarded", None, f"receive error: {exc}")
+            if self._recv_errors_in_row >= self.cfg.safety.max_bad_frames:
+                raise ReceiveFailedError(
+                    f"CAN receive failed {self._recv_errors_in_row} times in a row: {exc}"
+                ) from None
+            return _DISCARDED
+        if msg is not None:
+            self._recv_errors_in_row = 0
+        return msg
+
     def _rx(self, msg: can.Message, read, now: float) -> None:
+        if self.tap.is_echo(msg):
+            return
         self.stats.frames_in += 1
         if self.log is not None:
             self.log.rx(msg)
+        if not self.lockstep and msg.timestamp > 0:  # arrival time, never in the future
+            now = min(now, msg.timestamp + self._wall_to_mono)
         read(msg, now)
 
     def _answered(self, want: int) -> bool:
@@ -317,7 +518,7 @@ class ControlLoop:
             names.append("SSMP_LocPose/SSMP_LocVelocity")
         return ", ".join(names) + f" (counter {want})"
 
-    def _check_feedback(self, now: float) -> _Stop | None:
+    def _check_feedback(self, now: float) -> Stop | None:
         """The watchdogs of a RUNNING cycle; the first that trips, or None."""
         for wheel, why in self.driver.rejections:
             self._event("discarded", wheel + 1, why)
@@ -327,6 +528,7 @@ class ControlLoop:
             f = faults[0]
             return _fault(StopReason.DRIVE_FAULT, f"{self._wheel(f.wheel)}: {f.reason}", f.wheel)
         limit, safety = self.cfg.drives.feedback_timeout_s, self.cfg.safety
+        oldest = 0.0
         for i, w in enumerate(self.driver.wheels):
             if w.received_s is None or now - w.received_s > limit:
                 age = (
@@ -342,6 +544,7 @@ class ControlLoop:
             if w.bad_in_row >= safety.max_bad_frames:
                 message = f"{self._wheel(i)}: {w.bad_in_row} bad feedback frames in a row"
                 return _fault(StopReason.BAD_FRAMES, message, i)
+            oldest = max(oldest, now - w.received_s)
         if self.cycle.loc_stale_in_row >= safety.max_stale_frames:
             message = f"localization counter stuck for {self.cycle.loc_stale_in_row} samples"
             return _fault(StopReason.LOCALIZATION_LOST, message)
@@ -352,9 +555,10 @@ class ControlLoop:
         if seen is not None and now - seen > safety.localization_timeout_s:
             message = f"localization lost: last sample {(now - seen) * 1e3:.0f} ms ago"
             return _fault(StopReason.LOCALIZATION_LOST, message)
+        self.stats.max_feedback_age_s = max(self.stats.max_feedback_age_s, oldest)
         return None
 
-    def _check_following(self, out, t: float) -> _Stop | None:
+    def _check_following(self, out, t: float) -> Stop | None:
         """The following-error window: the tracking error may exceed the error of the
         first RUNNING cycle by `safety.following_error_m` (position) and
         `safety.following_error_rad` (heading) at most; past that the robot is not
@@ -388,8 +592,9 @@ class ControlLoop:
             parts.append(f"{self._wheel(i)} {w.fault or w.state}")
         return ", ".join(parts)
 
-    def _end_cycle(self, start: float) -> None:
-        """SYNC, heartbeat, statistics, next deadline.
+    def _end_cycle(self, start: float, paced: bool = True, stamps: list[int] | None = None) -> None:
+        """SYNC, heartbeat, statistics, next deadline; then, in the slack, the frame log's
+        formatting and the young GC generations (`stamps`: the end of the compute time).
 
         The SYNC carries the cycle index on the deadline grid (skipped deadlines count),
         so a log says which instant each cycle computed for, in either mode."""
@@ -398,6 +603,8 @@ class ControlLoop:
         if self._heartbeat_due <= 0:
             self._heartbeat()
         end = time.monotonic()
+        if stamps is not None:
+            stamps.append(time.perf_counter_ns())
         if self.log is not None:
             self.log.write_cycle(end)  # in the slack: after the compute time is taken
         self.gc.slack()
@@ -407,7 +614,11 @@ class ControlLoop:
         if self.lockstep:
             return
         self.stats.compute_s.append(end - start)
+        if not paced:
+            return
         self._deadline += self.period_s
+        if end - start > self.cfg.drives.feedback_timeout_s:
+            self._late(end - start, record=False)  # a stall within the cycle's own work
         late = end - self._deadline
         if late > 0:
             missed = math.floor(late / self.period_s) + 1
@@ -425,22 +636,61 @@ class ControlLoop:
         self._heartbeat(reason)
 
     def _shutdown(self, final: ControllerState, reason: StopReason) -> None:
-        """Zero torque and disable for a few cycles, report the final state, disable again.
+        """Zero torque and disable, one attempt per period, until STOP_CYCLES attempts got
+        out whole; then the final state and one more disable, until that got out too.
 
-        Every step is tried whatever the one before it did: a bus that fails must not
-        keep the next disable frame from being sent."""
+        On a failing bus every frame is still tried (`TxTap.tolerant`) and the attempts go
+        on for `drives.stop_retry_s` at most (loop time: cycles · period, also in
+        lockstep); `self.shutdown` says what got out, and when."""
         self.cycle.hold()
-        steps = [lambda: self._set_state(ControllerState.STOPPING, reason)]
-        for _ in range(STOP_CYCLES):
-            steps += [self.driver.disable, self._stop_sync]
-        steps += [lambda: self._set_state(final, reason), self.driver.disable]
-        for step in steps:
-            try:
-                step()
-            except can.CanError as exc:
-                self.shutdown_errors.append(str(exc))
+        tap, period = self.tap, self.period_s
+        bound_s = self.cfg.drives.stop_retry_s
+        tap.tolerant, tap.last_sent = True, {}
+        sent0, failed0 = tap.sent, tap.failed
+        attempts = clean = 0
+        disabled_after_s: float | None = None
+        complete = False
+        stopping_out = False  # the STOPPING heartbeat got out (retried until it does)
+        while True:
+            failed = tap.failed
+            last = clean >= STOP_CYCLES
+            if not stopping_out and not last:
+                self._set_state(ControllerState.STOPPING, reason)
+                stopping_out = tap.failed == failed
+            if last:
+                self._set_state(final, reason)
+            self.driver.disable()
+            if not last:
+                self._stop_sync()
+            attempts += 1
+            elapsed_s = attempts * period
+            if tap.failed == failed:
+                if disabled_after_s is None:
+                    disabled_after_s = elapsed_s - period  # this attempt's start
+                if last:
+                    complete = True
+                    break
+                clean += 1
+            elif tap.last_error is not None and tap.last_error not in self.shutdown_errors:
+                self.shutdown_errors.append(tap.last_error)
+            if elapsed_s >= bound_s:
+                break
+            if last and not self.lockstep:
+                time.sleep(period)  # (the other attempts are paced by `_stop_sync`)
+        tap.tolerant = False
         self.state = final
-        self.stats.frames_out = self.tap.sent
+        self.stats.frames_out = tap.sent
+        self.shutdown = {
+            "complete": complete,  # every stop frame, the final heartbeat included, got out
+            "attempts": attempts,  # one per control period
+            "frames_sent": tap.sent - sent0,
+            "frames_failed": tap.failed - failed0,
+            "drives_disabled_after_s": disabled_after_s,  # first attempt that got out whole
+            "retry_bound_s": bound_s,
+            "last_frames": {
+                f"0x{i:03X}": bytes(m.data).hex() for i, m in sorted(tap.last_sent.items())
+            },
+        }
 
     def _stop_sync(self) -> None:
         self.tap.send(self.protocol.encode_sync(self._k))

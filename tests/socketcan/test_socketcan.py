@@ -62,6 +62,7 @@ feedback_timeout_s = 1.0
 [sil]
 feedback_rate_hz = 20.0
 localization_rate_hz = 20.0
+command_timeout_s = 1.0  # the drives' own time-out: 20 cycles too (default 50 ms = 1 cycle)
 """
 
 
@@ -80,7 +81,10 @@ def _why_no_socketcan() -> str | None:
 
 _NO_SOCKETCAN = _why_no_socketcan()
 _NO_CAN_UTILS = [t for t in ("candump", "cansend", "canplayer") if shutil.which(t) is None]
-pytestmark = pytest.mark.skipif(_NO_SOCKETCAN is not None, reason=_NO_SOCKETCAN or "")
+pytestmark = [
+    pytest.mark.skipif(_NO_SOCKETCAN is not None, reason=_NO_SOCKETCAN or ""),
+    pytest.mark.slow,  # SIL runs and can-utils on a real vcan0
+]
 can_utils = pytest.mark.skipif(
     bool(_NO_CAN_UTILS),
     reason=f"can-utils missing ({', '.join(_NO_CAN_UTILS)}): apt install can-utils",
@@ -367,7 +371,11 @@ def test_replay_onto_bus(lockstep: LockstepRun, tmp_path: Path) -> None:
     with Candump(tmp_path / "seen.log") as dump:
         rc, printed = _ssmp("replay", str(lockstep.log), "--bus", CHANNEL, "--speed", "20")
     assert rc == 0 and f"replayed {len(logged)} frames" in printed
-    assert [_key(m) for m in dump.frames()] == logged
+    seen = list(dump.frames())
+    assert [_key(m) for m in seen[: len(logged)]] == logged
+    # then the stop frames (the log enables the drives): zero torque, Enable = 0
+    stops = [_protocol().decode(m) for m in seen[len(logged) :]]
+    assert len(stops) == 12 and all(not f.enable and f.torque_Nm == 0.0 for f in stops)
 
 
 # --- can-utils as the other node ----------------------------------------------------------

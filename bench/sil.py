@@ -1,0 +1,148 @@
+"""`ssmp sil` in real time (over udp, the plant in its own process: 500 Hz and 1 kHz;
+on virtual, the plant in a thread: 1 kHz), and lockstep SIL on virtual."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import can
+from common import INITIAL, Row, Settings
+
+from ssmp_ctrl.core.trajectory import Circle
+from ssmp_ctrl.params import Config
+
+OVERRUN_TARGET_PER_10K = 10.0  # issue "CAN system": at 1 kHz, real-time over udp
+LOCKSTEP_TARGET = 15.0  # issue 14: lockstep SIL on virtual, × real time
+
+
+SIL_UDP_PORT = 45501  # the `ssmp sil` runs' own port (other runs use the default 43113)
+
+
+# `ssmp sil` itself (ssmp_ctrl.cli.main) with the udp shorthand's port moved off the
+# default, so that other runs on this machine neither see nor disturb these frames.
+SIL_MAIN = (
+    "import sys; import ssmp_ctrl.runtime.bus as b; b.UDP_PORT = int(sys.argv[1]); "
+    "from ssmp_ctrl.cli import main; sys.exit(main(sys.argv[2:]))"
+)
+
+
+def _sil_run(rate_hz: float, s: Settings, bus: str = "udp", extra: tuple = ()) -> list[Row]:
+    """`ssmp sil` in real time: over udp the plant in a child process; on virtual in a
+    thread of the controller's process. `extra`: more `ssmp sil` options."""
+    label = f"sil {bus} {rate_hz:g} Hz" + "".join(f" {a}" for a in extra)
+    load1 = os.getloadavg()[0]
+    where = (
+        ["--bus", "udp"] if bus == "udp" else ["--bus", bus, "--channel", f"bench-{os.getpid()}"]
+    )
+    with tempfile.TemporaryDirectory(prefix="ssmp-bench-sil-") as tmp:
+        cmd = [
+            sys.executable, "-c", SIL_MAIN, str(SIL_UDP_PORT), "sil", *where, *extra,
+            "--duration", f"{s.rt_s:g}", "--rate", f"{rate_hz:g}", "--out", tmp,
+        ]  # fmt: skip
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=s.rt_s + 300)
+        except subprocess.TimeoutExpired:
+            why = f"no end within {s.rt_s + 300:g} s"
+            return [(f"{label}: overruns per 10,000 cycles", math.nan, "", why)]
+        summary_path = Path(tmp) / "summary.json"
+        if not summary_path.exists():
+            tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
+            why = f"exit {proc.returncode}: {tail[0]}"
+            return [(f"{label}: overruns per 10,000 cycles", math.nan, "", why)]
+        summary = json.loads(summary_path.read_text())
+    lp = summary["loop"]
+    slots = lp["cycles"] + lp["overruns"]  # deadlines: run, or skipped after an overrun
+    per_10k = lp["overruns"] / slots * 1e4 if slots else math.nan
+    plant = re.search(r"dropped steps (\d+)", proc.stdout)
+    state = f"{summary['final_state']}/{summary['stop_reason']}"
+    if summary["stop_reason"] != "NONE":
+        state += f" ({summary['stop_message']})"
+    discarded = [e for e in summary.get("events") or [] if e["kind"] == "discarded"]
+    if discarded:
+        first = discarded[0]
+        state += f"; {len(discarded)} frames discarded, first wheel {first['wheel']}: "
+        state += first["reason"]
+    note = (
+        f"{s.rt_s:g} s: {lp['cycles']} cycles, {lp['overruns']} overruns; {state}; "
+        f"plant dropped steps {plant.group(1) if plant else '?'}; load avg {load1:.2f} before"
+    )
+    met = "met" if per_10k < OVERRUN_TARGET_PER_10K else "missed"
+    note = f"target < {OVERRUN_TARGET_PER_10K:g}: {met}; " + note
+
+    def us(d: dict, k: str) -> float:
+        return math.nan if d[k] is None else float(d[k])
+
+    lat, comp = lp["lateness_us"], lp["compute_us"]
+    rms = summary.get("rms_position_error_m")
+    rms_note = f"rms position error {rms:.4g} m" if rms is not None else ""
+    return [
+        (f"{label}: overruns per 10,000 cycles", per_10k, "", note),
+        (f"{label}: lateness p50", us(lat, "p50"), "µs", "cycle start − deadline"),
+        (f"{label}: lateness p99", us(lat, "p99"), "µs", ""),
+        (f"{label}: lateness max", us(lat, "max"), "µs", ""),
+        (f"{label}: compute p50", us(comp, "p50"), "µs", "cycle start → after SYNC/heartbeat"),
+        (f"{label}: compute p99", us(comp, "p99"), "µs", rms_note),
+        (
+            f"{label}: GC pauses while running",
+            float(lp["gc"]["pauses"]),
+            "",
+            f"longest {lp['gc']['max_pause_us']} µs; generation-2 collections "
+            f"{lp['gc']['gen2_collections']} (summary.json loop.gc)",
+        ),
+    ]
+
+
+def bench_sil_realtime(s: Settings) -> list[Row]:
+    """`ssmp sil` in real time: over udp (plant in its own process) at 500 Hz and 1 kHz,
+    and on virtual (plant in a thread) at 1 kHz."""
+    return _sil_run(500.0, s) + _sil_run(1000.0, s) + _sil_run(1000.0, s, "virtual")
+
+
+def bench_lockstep_sil(s: Settings) -> list[Row]:
+    """Lockstep SIL on `virtual` (`run_controller` + the plant in a thread, as `ssmp sil
+    --bus virtual --lockstep`): simulated s per wall s of the run itself."""
+    from hil_sim.node import start_plant_thread
+    from ssmp_ctrl.runtime.session import RunSpec, run_controller
+
+    cfg, traj = Config(), Circle()
+    duration = 2 * s.rt_s
+    spec = RunSpec("circle", None, duration, INITIAL, True)
+    channel = f"bench-lockstep-{os.getpid()}"
+    bus, pbus = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
+    plant = start_plant_thread(cfg, pbus, INITIAL, True, idle_timeout_s=None, grace_s=0.05)
+    load1 = os.getloadavg()[0]
+    try:
+        with tempfile.TemporaryDirectory(prefix="ssmp-bench-ls-") as tmp:
+            t0 = time.perf_counter()
+            _, summary = run_controller(cfg, bus, traj, spec, Path(tmp))
+            wall = time.perf_counter() - t0
+    finally:
+        plant.stop(5.0)
+        bus.shutdown()
+        pbus.shutdown()
+    factor = duration / wall
+    met = "met" if factor >= LOCKSTEP_TARGET else "missed"
+    gc_ = summary["loop"]["gc"]
+    return [
+        (
+            "lockstep SIL on virtual: real-time factor",
+            factor,
+            "x",
+            f"target ≥ {LOCKSTEP_TARGET:g}: {met}; {duration:g} s simulated in {wall:.2f} s, "
+            f"{summary['final_state']}; load avg {load1:.2f}",
+        ),
+        (
+            "lockstep SIL: GC pauses while running",
+            float(gc_["pauses"]),
+            "",
+            f"longest {gc_['max_pause_us']} µs, generation-2 collections {gc_['gen2_collections']}",
+        ),
+    ]
