@@ -3,6 +3,7 @@ configuration. The RSS per hour is measured in bench/ (`bench/soak.py`), not ass
 
 from __future__ import annotations
 
+import io
 import math
 import random
 from pathlib import Path
@@ -83,6 +84,7 @@ def small_chunks(monkeypatch: pytest.MonkeyPatch) -> None:
     """Chunks of 64 rows and a figure series of 100 rows: a few thousand rows exercise
     what an hour does with the real sizes."""
     monkeypatch.setattr(series_module, "CHUNK_ROWS", 64)
+    monkeypatch.setattr(series_module, "READ_ROWS", 64)
     monkeypatch.setattr(series_module, "KEPT_ROWS", 100)
 
 
@@ -110,13 +112,18 @@ def test_streamed_series_is_the_in_memory_one(tmp_path: Path, small_chunks: None
 
 
 def test_rows_reach_the_file_as_the_run_goes(tmp_path: Path, small_chunks: None) -> None:
+    """Each row goes into the file's buffer as it comes: on disk, all but at most one
+    buffer's worth (8 KiB) of them, whatever the run's length."""
     path = tmp_path / "timeseries.csv"
     streamed = StreamedSeries(path, P, DT)
-    for row in _rows(64 * 5 + 3):
+    for row in _rows(3000):
         streamed.append(*row)
-    assert len(path.read_text().splitlines()) == 1 + 64 * 5  # header + the full chunks
+    on_disk = path.stat().st_size
     streamed.close()
-    assert len(path.read_text().splitlines()) == 1 + 64 * 5 + 3
+    whole = path.stat().st_size
+    assert whole > 100 * io.DEFAULT_BUFFER_SIZE
+    assert whole - io.DEFAULT_BUFFER_SIZE <= on_disk < whole
+    assert len(path.read_text().splitlines()) == 1 + 3000
 
 
 def test_a_non_finite_row_makes_the_figures_none(tmp_path: Path, small_chunks: None) -> None:

@@ -34,11 +34,13 @@ class TimeSeries:
         return len(self.data) // len(COLUMNS)
 
     def append(self, t: float, m: Measurement, out: ControlOutput) -> None:
+        self.data.extend(self.row(t, m, out))
+
+    def row(self, t: float, m: Measurement, out: ControlOutput) -> tuple[float, ...]:
+        """One cycle's values, in the order of `COLUMNS`."""
         d, e, er = out.desired, out.error, out.eta_r
-        self.data.extend(
-            (t, m.x, m.y, m.phi, d.x, d.y, d.phi, e.e_x, e.e_y, e.e_phi, *m.eta, *er, *out.tau,
-             self.wheel_radius_m * m.eta[2])
-        )  # fmt: skip
+        return (t, m.x, m.y, m.phi, d.x, d.y, d.phi, e.e_x, e.e_y, e.e_phi, *m.eta, *er,
+                *out.tau, self.wheel_radius_m * m.eta[2])  # fmt: skip
 
     def array(self) -> np.ndarray:
         return np.array(self.data, dtype=float).reshape(-1, len(COLUMNS))

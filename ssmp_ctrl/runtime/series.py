@@ -1,7 +1,8 @@
 """A run's time series on disk as it goes: bounded memory for runs of any length.
 
-`StreamedSeries` takes the loop's rows (`append`, as `TimeSeries` does), writes them to
-timeseries.csv a chunk at a time (`CHUNK_ROWS` rows, ~0.7 MB), feeds each chunk to
+`StreamedSeries` takes the loop's rows (`append`, as `TimeSeries` does) and formats each
+into timeseries.csv's buffer as it comes: the same small cost every cycle, where writing
+4096 rows at once stalled the loop for 65–100 ms. It feeds them `CHUNK_ROWS` at a time to
 `RunningFigures` (the summary, incrementally) and keeps a decimated copy of at most
 `KEPT_ROWS` rows for the figures: every `stride`-th row, the stride doubling (and every
 other kept row dropped) whenever the copy is full, so it stays uniform in time.
@@ -23,7 +24,8 @@ from ssmp_ctrl.core.controller import ControlOutput, Measurement
 from ssmp_ctrl.core.record import COLUMNS, RunningFigures, TimeSeries
 from ssmp_ctrl.params import Platform
 
-CHUNK_ROWS = 4096
+CHUNK_ROWS = 256  # rows per summary update
+READ_ROWS = 4096  # rows per block when the file is read back
 KEPT_ROWS = 20_000  # the figures' series: ≤ 3.4 MB whatever the run's length
 
 
@@ -44,23 +46,33 @@ class StreamedSeries:
         self.stride = 1
 
     def __len__(self) -> int:
-        return self._n + len(self._chunk)
+        return self._n
 
     def append(self, t: float, m: Measurement, out: ControlOutput) -> None:
-        self._chunk.append(t, m, out)
+        """One row: formatted into the file's buffer now (~20 µs, the same every cycle, and
+        written out by the buffer 8 KiB at a time), and into the summary and the figures'
+        series `CHUNK_ROWS` at a time (vectorized: ~0.1 ms per chunk)."""
+        row = self._chunk.row(t, m, out)
+        self._csv.writerow(row)
+        self._n += 1
+        self._chunk.data.extend(row)
         if len(self._chunk) >= CHUNK_ROWS:
-            self.flush()
+            self._add_chunk()
 
     def flush(self) -> None:
-        """Write the rows held so far (the loop calls nothing else; `close` flushes too)."""
-        if self._fh.closed or not len(self._chunk):
+        """Hand the rows held so far to the summary and put the file's buffer on disk (the
+        loop calls nothing else; `close` flushes too)."""
+        if self._fh.closed:
+            return
+        self._add_chunk()
+        self._fh.flush()
+
+    def _add_chunk(self) -> None:
+        if not len(self._chunk):
             return
         block = self._chunk.array()
-        self._csv.writerows(block.tolist())
-        self._fh.flush()
         self.figures.add(block)
-        self._keep(block, self._n)
-        self._n += len(block)
+        self._keep(block, self._n - len(block))
         self._chunk = TimeSeries(self.wheel_radius_m)
 
     def _keep(self, block: np.ndarray, first: int) -> None:
@@ -110,10 +122,10 @@ class StreamedSeries:
         return np.concatenate(blocks) if blocks else np.empty((0, len(COLUMNS)))
 
     def _blocks(self, first_row: int) -> Iterator[np.ndarray]:
-        """Rows first_row… of the file, `CHUNK_ROWS` at a time."""
+        """Rows first_row… of the file, `READ_ROWS` at a time."""
         if first_row >= self._n:
             return
         with self.path.open() as fh:
             lines = itertools.islice(fh, 1 + first_row, None)  # the header, then rows
-            while chunk := list(itertools.islice(lines, CHUNK_ROWS)):
+            while chunk := list(itertools.islice(lines, READ_ROWS)):
                 yield np.loadtxt(chunk, delimiter=",", ndmin=2).reshape(-1, len(COLUMNS))
