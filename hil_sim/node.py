@@ -14,10 +14,10 @@ Two modes:
   lost: the controller need not wait for them). Before
   the first SYNC, feedback (Counter 0) every 0.1 s announces the drives. The physics
   never looks at the clock.
-* real-time: absolute wall-clock deadlines (time.monotonic; sleep in `recv`, then a
-  short spin), a physics step per control period, feedback at sil.feedback_rate_hz
-  and localization at sil.localization_rate_hz (default: the control rate), counters
-  +1 per frame.
+* real-time: absolute wall-clock deadlines (time.monotonic; sleep in `recv` up to the
+  next one: no spin by default, which cost a quarter of a core), a physics step per
+  control period, feedback at sil.feedback_rate_hz and localization at
+  sil.localization_rate_hz (default: the control rate), counters +1 per frame.
 
 `run` returns on its stop event, on an idle timeout, or once a controller heartbeat
 reports STOPPED, FAULT or ESTOP and all drives are disabled (after a short grace).
@@ -159,7 +159,7 @@ class PlantNode:
         initial_pose: Pose = (0.0, 0.0, 0.0),
         lockstep: bool = False,
         *,
-        spin_s: float = 0.0005,
+        spin_s: float = 0.0,  # busy-wait this last stretch before a deadline
     ):
         self.bus = bus
         self.cfg = cfg
