@@ -18,7 +18,9 @@ DBC_FILES = sorted(Path(dbc_path()).parent.glob("*.dbc"))
 
 
 def test_there_are_dbc_files() -> None:
-    assert {p.name for p in DBC_FILES} >= {"ssmp.dbc", "odrive-cansimple.dbc"}
+    assert {p.name for p in DBC_FILES} >= {
+        "ssmp.dbc", "ssmp-packed.dbc", "ssmp-fd.dbc", "odrive-cansimple.dbc",
+    }  # fmt: skip
 
 
 @pytest.mark.parametrize("path", DBC_FILES, ids=lambda p: p.name)
@@ -36,6 +38,17 @@ def test_cycle_times_are_attributes() -> None:
     for name in ("SSMP_Sync", "SSMP_TorqueCmd_W1", "SSMP_Feedback_W4", "SSMP_LocPose"):
         assert cycle[name] == 2, name  # once per control cycle at the default 500 Hz
     assert cycle["SSMP_EStop"] is None  # event-driven
+    for name in ("ssmp-packed.dbc", "ssmp-fd.dbc"):  # designed for 1 kHz
+        db = cantools.database.load_file(str(dbc_path(name)), strict=True)
+        cycle = {m.name: m.cycle_time for m in db.messages}
+        assert cycle["SSMP_CtrlHeartbeat"] == round(1000 / HEARTBEAT_HZ)
+        assert cycle["SSMP_EStop"] is None
+        fast = [n for n in cycle if "Feedback" in n or "TorqueCmd" in n or n.startswith("SSMP_Loc")]
+        assert len(fast) == 5 and all(cycle[n] == 1 for n in fast), name
+        status = [n for n in cycle if "Status" in n]
+        assert (
+            all(cycle[n] == 10 for n in status) and len(status) == (name == "ssmp-packed.dbc") * 2
+        )
     od = cantools.database.load_file(str(dbc_path("odrive-cansimple.dbc")), strict=True)
     assert od.get_message_by_name("Axis2_Heartbeat").cycle_time == 100  # ODrive's defaults
     assert od.get_message_by_name("Axis2_Get_Encoder_Estimates").cycle_time == 10
@@ -54,6 +67,7 @@ def _summary(db: cantools.database.Database) -> dict:
         m.frame_id: (
             m.name,
             m.length,
+            m.is_fd,
             sorted(m.senders),
             m.cycle_time,
             m.comment or None,
