@@ -78,6 +78,11 @@ class MotorDriver(ABC):
     def quantised(self, wheel: int, tau_Nm: float) -> float:
         """The wheel torque (N·m) the drive receives for `tau_Nm`, after encoding."""
 
+    def read_ids(self) -> frozenset[int] | None:
+        """The 11-bit IDs `handle` takes while the loop runs (for the interface's ID
+        filters: our own frames' echoes and foreign traffic not among them); None: all."""
+        return None
+
     def enable(self) -> None:
         """Ask the drives to enable with zero torque; call each cycle until `ready()`."""
         self.write((0.0, 0.0, 0.0, 0.0), True)

@@ -545,6 +545,10 @@ class Cia402Driver(MotorDriver):
             return True
         return cid in self._echo_ids
 
+    def read_ids(self) -> frozenset[int]:
+        """The mapped TPDOs, and each node's EMCY, SDO answers and heartbeat."""
+        return frozenset(self._tpdo) | frozenset(self._notify_ids)
+
     def _reject(self, wheel: int, why: str) -> None:
         self.rejected += 1
         self.rejections.append((wheel, why))

@@ -121,6 +121,10 @@ class GenericDriver(MotorDriver):
         w.counter = counter
         w.frames += 1
 
+    def read_ids(self) -> frozenset[int]:
+        """The four SSMP_Feedback IDs."""
+        return frozenset(self._feedback)
+
     def setpoint(self, msg: can.Message) -> tuple[int, float] | None:
         codec = self.protocol.codec(msg.arbitration_id)
         if codec is None or codec not in self.protocol.torque:

@@ -271,6 +271,11 @@ class OdriveDriver(MotorDriver):
             return False
         return True
 
+    def read_ids(self) -> frozenset[int]:
+        """Each axis's Heartbeat, Get_Encoder_Estimates, Get_Torques and Get_Error."""
+        cmds = (self._hb_cmd, self._enc_cmd, self._tq_cmd, self.p.get_error.cmd)
+        return frozenset(n << 5 | c for n in self._wheel for c in cmds)
+
     def _reject(self, i: int, why: str) -> None:
         self.rejected += 1
         self.rejections.append((i, why))

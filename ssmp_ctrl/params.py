@@ -146,6 +146,9 @@ class Bus:
     bitrate: Annotated[int, Field(ge=1000, le=10_000_000, strict=True)] | None = None
     fd: bool = False
     port: Annotated[int, Field(gt=0, lt=65536, strict=True)] | None = None  # udp_multicast only
+    # `run`/`sil`: the interface drops every ID the loop does not read (set_filters: in the
+    # kernel on SocketCAN, in python-can on virtual/udp); `check` never filters
+    filter_ids: bool = True
 
 
 @dataclass(frozen=True, config=_STRICT)

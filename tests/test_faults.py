@@ -447,7 +447,8 @@ def test_cli_bad_fault_spec_is_one_line_exit_2(tmp_path: Path, capsys) -> None:
 def test_cli_sil_fault_silent_wheel(tmp_path: Path, capsys) -> None:
     out = tmp_path / "out"
     argv = ["sil", "--bus", "virtual", "--lockstep", "--duration", "1", "--out", str(out)]
-    code = main([*argv, "--fault", "silent:w2@0.5", "--fault", "flood:2@0"])
+    # unfiltered (--no-id-filter), so that the flood reaches the loop and is counted
+    code = main([*argv, "--no-id-filter", "--fault", "silent:w2@0.5", "--fault", "flood:2@0"])
     assert code == 1
     summary = read_summary(out)
     assert (summary["stop_reason"], summary["events"][-1]["wheel"]) == ("FEEDBACK_TIMEOUT", 2)

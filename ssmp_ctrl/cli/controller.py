@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 
 from ssmp_ctrl.cli.options import ensure_out_dir, initial_pose, print_summary
 from ssmp_ctrl.params import Config
@@ -151,6 +152,10 @@ def controller_run(
     from ssmp_ctrl.runtime.session import exit_code, run_controller
 
     check_id_plan(cfg)  # before any plant starts or frame is sent
+    if bus_cfg.filter_ids != cfg.bus.filter_ids:  # --no-id-filter
+        cfg = dataclasses.replace(
+            cfg, bus=dataclasses.replace(cfg.bus, filter_ids=bus_cfg.filter_ids)
+        )
     if args.log is not None:
         check_log_path(args.log)
     if getattr(args, "mcap", None) is not None:  # before the run, not after it

@@ -277,6 +277,10 @@ def run_row(row: Row, out: Path, cfg: Config | None = None) -> FaultRun:
     if row.torque_limit_Nm is not None:
         ctl = dataclasses.replace(cfg.controller, torque_limit_Nm=row.torque_limit_Nm)
         cfg = dataclasses.replace(cfg, controller=ctl)
+    if any(spec.startswith("flood") for spec in row.specs):
+        # the loop's own handling of foreign frames, as on an interface without ID
+        # filters: with them (bus.filter_ids, the default) the interface drops the flood
+        cfg = dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, filter_ids=False))
     if row.kill_at_s is not None:
         return _run_killed(row, out, cfg)
     return _run_lockstep(row, out, cfg)

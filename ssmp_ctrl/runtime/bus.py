@@ -33,6 +33,14 @@ def add_bus_options(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--port", type=ranged(int, 1, 65535), help=f"udp_multicast port (default {UDP_PORT})"
     )
+    g.add_argument(
+        "--no-id-filter",
+        dest="filter_ids",
+        action="store_false",
+        default=None,
+        help="run/sil: no ID filters on the interface (bus.filter_ids = false): the loop "
+        "sees, logs and counts foreign frames",
+    )
 
 
 def bus_from_args(base: Bus, args: argparse.Namespace) -> Bus:
@@ -44,6 +52,7 @@ def bus_from_args(base: Bus, args: argparse.Namespace) -> Bus:
         bitrate=args.bitrate or base.bitrate,
         fd=base.fd if args.fd is None else args.fd,
         port=args.port or base.port,
+        filter_ids=base.filter_ids if getattr(args, "filter_ids", None) is None else False,
     )
 
 
@@ -98,6 +107,20 @@ def is_simulated(kwargs: dict) -> bool:
         net = Path("/sys/class/net") / str(kwargs["channel"])
         return net.exists() and not (net / "device").exists()
     return False
+
+
+def id_filters(ids) -> list[dict]:
+    """python-can `can_filters` that pass exactly the 11-bit `ids`."""
+    return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(ids)]
+
+
+def filters_in_interface(bus) -> bool:
+    """True if `bus` (or the bus a wrapper delegates to) filters IDs below python-can's
+    own software check: its interface overrides `BusABC._apply_filters` (SocketCAN's
+    kernel filters, hardware acceptance filters); `virtual` and `udp_multicast` do not."""
+    method = getattr(bus, "_apply_filters", None)
+    func = getattr(method, "__func__", None)
+    return func is not None and func is not can.BusABC._apply_filters
 
 
 def open_bus(b: Bus) -> can.BusABC:

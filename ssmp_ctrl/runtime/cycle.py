@@ -125,7 +125,10 @@ class ControlCycle:
         if p is not None and v is not None and p.counter == v.counter:
             self._pose = self._velocity = None
             if (self.loc_received or self._asserted) and self._implausible(p):
-                self.counts.rejected += 1  # LocPose has no checksum: a flipped bit jumps
+                # LocPose has no checksum: a flipped bit jumps. The frame that completed
+                # the pair, counted as accepted above, is a rejected one (each frame once)
+                self.counts.accepted -= 1
+                self.counts.rejected += 1
                 self.loc_bad_in_row += 1
                 return
             self.loc_bad_in_row = 0

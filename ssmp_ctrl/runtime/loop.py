@@ -20,6 +20,7 @@ from drivers.base import MotorDriver
 from ssmp_ctrl.core.record import TimeSeries
 from ssmp_ctrl.params import Config
 from ssmp_ctrl.protocol.frames import ControllerState, SsmpProtocol, StopReason
+from ssmp_ctrl.runtime.bus import filters_in_interface, id_filters
 from ssmp_ctrl.runtime.cycle import ControlCycle
 from ssmp_ctrl.runtime.framelog import FrameLog
 from ssmp_ctrl.runtime.gc_policy import GcDiscipline
@@ -56,6 +57,9 @@ class TxTap:
         self.tolerant = False
         self.last_error: str | None = None
         self.last_sent: dict[int, can.Message] = {}  # while tolerant: ID -> last frame out
+        # with the interface's ID filters set: only frames of these IDs can come back, so
+        # only these are remembered for `is_echo` (None: every frame sent)
+        self.admitted: frozenset[int] | None = None
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         stamp = time.time()
@@ -71,12 +75,6 @@ class TxTap:
             self.last_error = str(exc)
             return
         self.sent += 1
-        key = (msg.arbitration_id, bytes(msg.data))
-        stamps = self._unechoed.get(key)
-        if stamps is None:
-            stamps = self._unechoed[key] = deque()
-        stamps.append(stamp)
-        self._sent_at.append((stamp, key))
         if self.tolerant:  # a copy: a driver may reuse its message objects
             self.last_sent[msg.arbitration_id] = can.Message(
                 arbitration_id=msg.arbitration_id,
@@ -85,10 +83,22 @@ class TxTap:
             )
         if self.log is not None:
             self.log.tx(msg, stamp)
+        admitted = self.admitted
+        if admitted is not None and msg.arbitration_id not in admitted:
+            return  # filtered out by the interface: never comes back
+        key = (msg.arbitration_id, bytes(msg.data))
+        stamps = self._unechoed.get(key)
+        if stamps is None:
+            stamps = self._unechoed[key] = deque()
+        stamps.append(stamp)
+        self._sent_at.append((stamp, key))
 
     def is_echo(self, msg: can.Message) -> bool:
         """True (and counted) if `msg` is one of our sent frames coming back."""
         sent_at, unechoed = self._sent_at, self._unechoed
+        if not unechoed:  # nothing of ours can be on its way back (what is left is echoed)
+            sent_at.clear()
+            return False
         old = time.time() - ECHO_WINDOW_S
         while sent_at and sent_at[0][0] < old:  # never echoed (no echoing bus): forget
             stamp, key = sent_at.popleft()
@@ -241,12 +251,42 @@ class ControlLoop:
         self.shutdown: dict = {}  # what the stop path got out (`_shutdown`)
         self._deadline = 0.0
         self.gc = GcDiscipline()  # frozen and young-only collection while RUNNING
+        self.filtered_ids = 0  # IDs read once `filter_bus` is called (0: unfiltered)
+        self._accept: frozenset[int] | None = None  # the IDs read (`filter_bus`); None: all
         self._run_start_k: int | None = None  # the cycle that entered RUNNING
         self._prev_k = 0  # the cycle of the last update
         self._resumed_s: float | None = None  # real-time: when the loop resumed from a stall
         self._recv_errors_in_row = 0
         self._wall_to_mono = 0.0  # real-time: monotonic − wall clock, set at each read
         self._following_start: tuple[float, float] | None = None  # (m, rad) at RUNNING
+
+    def read_ids(self) -> frozenset[int] | None:
+        """The IDs the loop reads: the driver's (`MotorDriver.read_ids`), LocPose,
+        LocVelocity, E-stop and SimStep; None if the driver reads any."""
+        ids = self.driver.read_ids()
+        if ids is None:
+            return None
+        p = self.protocol
+        return ids | {p.loc_pose.frame_id, p.loc_velocity.frame_id, p.estop.frame_id,
+                      p.sim_step.frame_id}  # fmt: skip
+
+    def filter_bus(self) -> int:
+        """Read only `read_ids`: neither our own frames' echoes nor foreign traffic reach
+        `ControlCycle.read` (no decode, no log entry, no count). On an interface that
+        filters by itself (SocketCAN in the kernel, hardware filters) python-can's
+        `set_filters` is set too; on `virtual` and `udp_multicast` (python-can would
+        filter in software, and its `recv(0)` returns None at the first frame it drops,
+        which would end the drain early) the loop drops them right after the receive.
+        Returns the number of IDs passed (0: unfiltered)."""
+        ids = self.read_ids()
+        if not ids:
+            return 0
+        if filters_in_interface(self.bus):
+            self.bus.set_filters(id_filters(ids))
+        self._accept = ids
+        self.tap.admitted = ids
+        self.filtered_ids = len(ids)
+        return len(ids)
 
     def request_stop(self, reason: StopReason, message: str) -> None:
         """Ask the loop to stop at the next cycle (safe to call from a signal handler)."""
@@ -446,7 +486,7 @@ class ControlLoop:
 
     def _read(self) -> None:
         """Drain the receive queue; in lockstep, first wait for the plant's full answer."""
-        recv, read, own = self._recv, self.cycle.read, self._own_ids
+        recv, read, own, accept = self._recv, self.cycle.read, self._own_ids, self._accept
         now = self._k * self.period_s if self.lockstep else time.monotonic()
         # python-can stamps frames on the wall clock (virtual: at send; udp_multicast,
         # socketcan: the kernel's receive time): mapped onto the loop's monotonic clock.
@@ -464,13 +504,23 @@ class ControlLoop:
                         f"{self.lockstep_timeout_s:g} s: missing {self._missing(want)}"
                     )
                 msg = recv(min(remaining, 0.05))
-                if msg is not None and msg is not _DISCARDED and msg.arbitration_id not in own:
+                if msg is None or msg is _DISCARDED:
+                    continue
+                if accept is None:
+                    if msg.arbitration_id not in own:
+                        self._rx(msg, read, now)
+                elif msg.arbitration_id in accept and not msg.is_extended_id:
                     self._rx(msg, read, now)
         for _ in range(MAX_DRAIN):
             msg = recv(0.0)
             if msg is None:
                 break
-            if msg is not _DISCARDED and msg.arbitration_id not in own:
+            if msg is _DISCARDED:
+                continue
+            if accept is None:
+                if msg.arbitration_id not in own:
+                    self._rx(msg, read, now)
+            elif msg.arbitration_id in accept and not msg.is_extended_id:
                 self._rx(msg, read, now)
 
     def _recv(self, timeout: float) -> can.Message | None:

@@ -147,6 +147,8 @@ def run_controller(
         # The signal handlers stay until the summary is written: a second Ctrl-C in the
         # stop path, while the logs close or while writing changes nothing (the stop was
         # asked for already).
+        if cfg.bus.filter_ids:
+            loop.filter_bus()  # after the drives' set-up (CiA 402 SDO) read the bus
         with _stop_on_signals(loop):
             try:
                 result = loop.run()
@@ -213,6 +215,7 @@ def _summary(cfg: Config, spec: RunSpec, result: LoopResult, cycle, loop, series
                 "frames_rejected": cycle.counts.rejected,
                 "frames_unknown": cycle.counts.unknown,
                 "gc": loop.gc.as_dict(),
+                "id_filters": loop.filtered_ids,  # IDs the interface passes; 0: unfiltered
             },
             "events": [dataclasses.asdict(e) for e in result.events],
             "shutdown_errors": loop.shutdown_errors,  # CAN errors while sending the stop frames

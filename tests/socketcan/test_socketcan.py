@@ -332,6 +332,27 @@ def test_generic_driver_start_up(relaxed_config: Path) -> None:
         assert stats is not None and stats.torque_cmds > 0 and stats.rejected == 0
 
 
+def test_kernel_id_filters_drop_foreign_frames_and_echoes() -> None:
+    """On SocketCAN the loop's ID filters are kernel filters (python-can `set_filters`):
+    a foreign frame, and a frame this host sent (SocketCAN loops it back to every other
+    socket of the host), never reach the filtered socket; the wanted ID does."""
+    from ssmp_ctrl.runtime.bus import filters_in_interface, id_filters
+
+    rx, tx = _open_bus(), _open_bus()
+    try:
+        assert filters_in_interface(rx)
+        rx.set_filters(id_filters({0x181}))
+        for fid in (0x555, 0x101, 0x181):
+            tx.send(can.Message(arbitration_id=fid, data=b"\x01", is_extended_id=False))
+        got = []
+        while (msg := rx.recv(1.0 if not got else 0.2)) is not None:
+            got.append(msg.arbitration_id)
+    finally:
+        rx.shutdown()
+        tx.shutdown()
+    assert got == [0x181]
+
+
 @sil_plant
 @can_utils
 def test_lockstep_sil(lockstep: LockstepRun) -> None:
@@ -341,6 +362,7 @@ def test_lockstep_sil(lockstep: LockstepRun) -> None:
     assert (s["final_state"], s["stop_reason"]) == ("STOPPED", "NONE")
     assert s["loop"]["lockstep"] and s["loop"]["cycles"] >= 500
     assert s["loop"]["frames_rejected"] == 0 and s["loop"]["frames_unknown"] == 0
+    assert s["loop"]["id_filters"] == 8  # kernel filters: 4 feedback, loc ×2, E-stop, SimStep
     plant_line = next(line for line in lockstep.printed.splitlines() if line.startswith("plant:"))
     assert "rejected 0" in plant_line and "steps" in plant_line
     # What an independent node saw: the controller's states in order.
