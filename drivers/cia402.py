@@ -46,7 +46,6 @@ ratio maps them to the wheel (N·m, rad, rad/s).
 from __future__ import annotations
 
 import math
-import struct
 import time
 import warnings
 from collections.abc import Iterable
@@ -56,15 +55,18 @@ from pathlib import Path
 
 import can
 import canopen
+import cantools
 from canopen.emcy import EmcyError
 from canopen.nmt import NMT_STATES
 from canopen.objectdictionary import datatypes
 from canopen.pdo import PdoMap
 from canopen.profiles.p402 import OperationMode, State402
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
+from cantools.database.conversion import BaseConversion
 
 from ssmp_ctrl.core.controller import WheelTorques
 from ssmp_ctrl.params import Config
+from ssmp_ctrl.protocol.codec import CompiledMessage, compile_message
 
 from .base import (
     DriveStartupError,
@@ -95,13 +97,6 @@ HEARTBEAT_CONSUMER, RPDO_EVENT_TIMER, ABORT_CONNECTION = (
 # The PDOs configured at set-up: (number, predefined COB-ID base, mapped objects).
 RPDO = (2, 0x300, (0x6040, 0x6071))
 TPDOS = ((1, 0x180, (0x6041, 0x6064, 0x6077)), (2, 0x280, (0x606C,)))
-
-_STRUCT_CODES = {
-    datatypes.INTEGER8: "b", datatypes.UNSIGNED8: "B",
-    datatypes.INTEGER16: "h", datatypes.UNSIGNED16: "H",
-    datatypes.INTEGER32: "i", datatypes.UNSIGNED32: "I",
-    datatypes.REAL32: "f",
-}  # fmt: skip
 
 
 class EdsWarning(UserWarning):
@@ -155,27 +150,58 @@ def address_space(cfg: Config) -> dict[int, str]:
     return ids
 
 
+# CANopen basic data types as DBC signals: (signed, float); BOOLEAN is a 1-bit field.
+_PDO_TYPES = {
+    datatypes.BOOLEAN: (False, False),
+    datatypes.INTEGER8: (True, False), datatypes.UNSIGNED8: (False, False),
+    datatypes.INTEGER16: (True, False), datatypes.UNSIGNED16: (False, False),
+    datatypes.INTEGER32: (True, False), datatypes.UNSIGNED32: (False, False),
+    datatypes.INTEGER64: (True, False), datatypes.UNSIGNED64: (False, False),
+    datatypes.REAL32: (False, True), datatypes.REAL64: (False, True),
+}  # fmt: skip
+
+
+def pdo_message(pdo: PdoMap) -> cantools.database.Message:
+    """A canopen PDO map as a cantools message: one little-endian signal per mapped
+    object at its bit offset and length (CiA 301 packs them LSB first), signed or float
+    by the object's data type, named ``O6041_0`` (index, subindex). So the PDO goes
+    through the one codec (`ssmp_ctrl.protocol.codec`), with canopen's mapping as the
+    source of truth."""
+    signals = []
+    for var in pdo.map:
+        kind = _PDO_TYPES.get(var.od.data_type)
+        if kind is None:
+            raise ValueError(f"{pdo.name}: 0x{var.index:04X} is not a basic numeric type")
+        signed, is_float = kind
+        conversion = BaseConversion.factory(scale=1, offset=0, is_float=is_float)
+        name = f"O{var.index:04X}_{var.subindex}"
+        signals.append(
+            cantools.database.can.Signal(
+                name, var.offset, var.length, "little_endian", signed, conversion=conversion
+            )
+        )
+    assert pdo.cob_id is not None
+    length = (sum(var.length for var in pdo.map) + 7) // 8
+    return cantools.database.can.Message(pdo.cob_id, pdo.name, length, signals, strict=True)
+
+
 @dataclass(frozen=True)
 class PdoLayout:
-    """A PDO's bytes as `struct` sees them: which objects, in which order."""
+    """A PDO compiled (`pdo_message` → `compile_message`): `codec.encode(*values)` and
+    `codec.decode(data)` in the order of `indices`; `size` bytes."""
 
     cob_id: int
-    codec: struct.Struct
+    codec: CompiledMessage
     indices: tuple[int, ...]
+    size: int
 
     @classmethod
     def of(cls, pdo: PdoMap) -> PdoLayout:
-        """Compile a canopen PDO map; every object must be byte-aligned and whole."""
-        fmt, indices, bit = "<", [], 0
-        for var in pdo.map:
-            code = _STRUCT_CODES.get(var.od.data_type)
-            if code is None or var.offset != bit or var.length != struct.calcsize(code) * 8:
-                raise ValueError(f"{pdo.name}: 0x{var.index:04X} is not a whole byte-aligned value")
-            fmt += code
-            indices.append(var.index)
-            bit += var.length
-        assert pdo.cob_id is not None
-        return cls(pdo.cob_id, struct.Struct(fmt), tuple(indices))
+        """Compile a canopen PDO map (any bit layout of basic numeric objects)."""
+        message = pdo_message(pdo)
+        names = tuple(s.name for s in message.signals)
+        indices = tuple(var.index for var in pdo.map)
+        return cls(message.frame_id, compile_message(message, order=names), indices, message.length)
 
 
 @dataclass
@@ -524,11 +550,11 @@ class Cia402Driver(MotorDriver):
             wheel, bit, layout = entry
             if msg.is_remote_frame:
                 return True
-            if len(msg.data) != layout.codec.size:
+            if len(msg.data) != layout.size:
                 self._reject(wheel, f"TPDO 0x{cid:03X}: DLC {len(msg.data)}")
                 return True
             dr = self.drives[wheel]
-            dr.raw.update(zip(layout.indices, layout.codec.unpack(msg.data)))
+            dr.raw.update(zip(layout.indices, layout.codec.decode(msg.data)))
             dr.mask |= bit
             if dr.mask == self._full_mask:
                 dr.mask = 0
@@ -616,7 +642,7 @@ class Cia402Driver(MotorDriver):
                 self._next_heartbeat = now + self._heartbeat_period_s
         for i, layout in enumerate(self._rpdo):
             self.drives[i].controlword = controlwords[i]
-            data = layout.codec.pack(
+            data = layout.codec.encode(
                 *(controlwords[i] if idx == 0x6040 else permille[i] for idx in layout.indices)
             )
             send(can.Message(arbitration_id=layout.cob_id, data=data, is_extended_id=False))
@@ -683,8 +709,8 @@ class Cia402Driver(MotorDriver):
     def setpoint(self, msg: can.Message) -> tuple[int, float] | None:
         """(wheel, N·m) of a logged RPDO that enables (controlword 0x0F), else None."""
         for i, layout in enumerate(self._rpdo):
-            if msg.arbitration_id == layout.cob_id and len(msg.data) == layout.codec.size:
-                values = dict(zip(layout.indices, layout.codec.unpack(msg.data)))
+            if msg.arbitration_id == layout.cob_id and len(msg.data) == layout.size:
+                values = dict(zip(layout.indices, layout.codec.decode(msg.data)))
                 if values.get(0x6040) != CW_ENABLE:
                     return None
                 return i, values[0x6071] * self.drives[i].rated_Nm * self.gear / 1000

@@ -420,7 +420,7 @@ class EmulatedDrive:
 
     def on_rpdo(self, cob_id: int, data: bytes) -> None:
         layout, trans = self.rpdos[cob_id]
-        if len(data) != layout.codec.size:
+        if len(data) != layout.size:
             if cob_id not in self._bad_length_reported:
                 self._bad_length_reported.add(cob_id)
                 self.node.emcy.send(*EMCY_PDO_LENGTH)
@@ -433,7 +433,7 @@ class EmulatedDrive:
             self._apply_rpdo(layout, data)
 
     def _apply_rpdo(self, layout: PdoLayout, data: bytes) -> None:
-        values = dict(zip(layout.indices, layout.codec.unpack(data)))
+        values = dict(zip(layout.indices, layout.codec.decode(data)))
         if 0x6071 in values:
             self.target = values[0x6071]
         if 0x6060 in values and values[0x6060] in SUPPORTED_MODES:
@@ -458,7 +458,7 @@ class EmulatedDrive:
         out = []
         for tp in self.tpdos:
             layout, trans = tp[0], tp[1]
-            data = layout.codec.pack(*(self.value(i) for i in layout.indices))
+            data = bytes(layout.codec.encode(*(self.value(i) for i in layout.indices)))
             if 1 <= trans <= 240:
                 tp[2] += 1
                 due = tp[2] >= trans
