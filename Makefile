@@ -17,8 +17,12 @@ $(VENV)/third-party/.canopen: $(VENV)/.installed
 .PHONY: install demo demo-live test test-fast test-socketcan bench report comparison faults
 install: $(VENV)/.installed $(VENV)/third-party/.canopen
 
+# The demo runs at SCHED_FIFO priority 20 where this user may (root, CAP_SYS_NICE or an
+# rtprio limit), as the loop runs on a robot; elsewhere at normal priority.
+DEMO_RT = $(shell python3 -c 'import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20)); print("--rt-priority 20")' 2>/dev/null)
+
 demo: $(VENV)/.installed
-	$(VENV)/bin/ssmp sil --duration 30 --out out/demo
+	$(VENV)/bin/ssmp sil --duration 30 --out out/demo $(DEMO_RT)
 
 demo-live: $(VENV)/.installed
 	bash examples/live_demo.sh
