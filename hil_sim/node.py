@@ -67,6 +67,7 @@ from ssmp_ctrl.protocol.frames import (
     TorqueCommand,
     WheelFeedback,
 )
+from ssmp_ctrl.runtime.gc_policy import GcDiscipline
 from ssmp_ctrl.sim.plant import Plant, PlantState
 
 from .emulation import DriveEmulation, DriveFrame
@@ -75,6 +76,7 @@ from .motor import Motor, MotorParams, encoder_count
 Pose = tuple[float, float, float]  # x (m), y (m), φ (rad)
 
 BOOT_FEEDBACK_PERIOD_S = 0.1  # lockstep, before the first SYNC
+GC_SLACK_S = 0.001  # real-time: collect young generations only with this much time to spare
 POLL_S = 0.05  # longest blocking receive: bounds the reaction to stop and timeouts
 MAX_CATCHUP_STEPS = 5  # real-time: steps run at once after falling behind; more are dropped
 STOP_STATES = frozenset({ControllerState.STOPPED, ControllerState.FAULT, ControllerState.ESTOP})
@@ -127,8 +129,14 @@ class NodeStats:
     recv_errors: int = 0  # receives that raised (a datagram that is no frame…): discarded
     dropped_steps: int = 0  # real-time: steps skipped after falling behind
     max_late_s: float = 0.0  # real-time: worst lateness of a physics step
+    gc: dict | None = None  # real-time in a process of its own: `GcDiscipline.as_dict()`
     exit_reason: str = ""
     state: PlantState = field(default_factory=PlantState)
+
+    def _gc_summary(self) -> str:
+        if not self.gc:
+            return ""
+        return f", gc pauses {self.gc['pauses']} (max {self.gc['max_pause_us'] / 1e3:.1f} ms)"
 
     def summary(self) -> str:
         """One line for the CLI."""
@@ -140,8 +148,8 @@ class NodeStats:
             f"out {self.frames_out}, torque {self.torque_cmds}, sync {self.syncs}, "
             f"rejected {self.rejected}, send errors {self.send_errors}, "
             f"receive errors {self.recv_errors}, "
-            f"dropped steps {self.dropped_steps}; final pose x={s.x:.3f} m y={s.y:.3f} m "
-            f"phi={wrap_angle(s.phi):.4f} rad"
+            f"dropped steps {self.dropped_steps}{self._gc_summary()}; "
+            f"final pose x={s.x:.3f} m y={s.y:.3f} m phi={wrap_angle(s.phi):.4f} rad"
         )
 
 
@@ -180,6 +188,7 @@ class PlantNode:
         self._grace_deadline: float | None = None
         self._recv_errors_in_row = 0
         self._lock = threading.Lock()
+        self._gc: GcDiscipline | None = None  # `run(own_process=True)` in real time
         self.drives = make_emulation(self)
 
     # --- physics and frames ---------------------------------------------------------------
@@ -333,6 +342,7 @@ class PlantNode:
         idle_timeout_s: float | None = 1.0,
         start_timeout_s: float | None = None,
         grace_s: float = 0.2,
+        own_process: bool = False,
     ) -> NodeStats:
         """Serve until stopped; returns the statistics (also in `self.stats`).
 
@@ -340,14 +350,23 @@ class PlantNode:
         return when none arrived for this long; None = never. start_timeout_s: return
         if the first never arrives; None = wait. grace_s: after the controller's STOPPED,
         FAULT or ESTOP heartbeat, how long all drives must be off before returning.
+        own_process: the plant is this process's one loop (`serve`, `spawn_plant`): in real
+        time it keeps the loop's garbage-collector discipline (`GcDiscipline`: no full
+        collection while it serves; a thread beside a controller leaves that to the loop).
         """
         t0 = time.monotonic()
+        self._gc = GcDiscipline() if own_process and not self.lockstep else None
         serve = self._run_lockstep if self.lockstep else self._run_realtime
         try:
+            if self._gc is not None:
+                self._gc.start()
             self.stats.exit_reason = serve(stop_event, idle_timeout_s, start_timeout_s, grace_s)
         except _BusGoneError:
             self.stats.exit_reason = EXIT_BUS_ERROR
         finally:
+            if self._gc is not None:
+                self._gc.stop()
+                self.stats.gc = self._gc.as_dict()
             if self.drives is not None:
                 self.drives.close()
             self.stats.wall_time_s = time.monotonic() - t0
@@ -414,6 +433,7 @@ class PlantNode:
         grace_s: float,
     ) -> str:
         handle, monotonic, st = self.handle, time.monotonic, self.stats
+        gc_slack = self._gc.slack if self._gc is not None else None
         dt = self.dt_s
         rate_hz = self.cfg.controller.rate_hz
         fb_T = 1.0 / (self.cfg.sil.feedback_rate_hz or rate_hz)
@@ -460,6 +480,8 @@ class PlantNode:
                 deadline = min(deadline, self.drives.tick(now))
             remaining = deadline - monotonic()
             timeout = 0.0 if remaining <= self.spin_s else min(remaining - self.spin_s, POLL_S)
+            if gc_slack is not None and timeout > GC_SLACK_S:  # young generations, in slack
+                gc_slack()
             msg = self._recv(timeout)
             if msg is None:
                 continue
@@ -493,7 +515,7 @@ def serve(
     Ctrl-C ends it like the stop event (exit_reason "interrupted")."""
     node = PlantNode(bus, cfg, initial_pose, lockstep)
     try:
-        return node.run(stop_event, idle_timeout_s, start_timeout_s, grace_s)
+        return node.run(stop_event, idle_timeout_s, start_timeout_s, grace_s, own_process=True)
     except KeyboardInterrupt:
         node.stats.exit_reason = EXIT_INTERRUPTED
         return node.stats
@@ -642,7 +664,7 @@ def child_main() -> None:
             node = PlantNode(plant_bus, cfg, initial_pose, lockstep)
             out.write(b"R")
             out.flush()
-            result = (node.run(stop, **run_kwargs), None)
+            result = (node.run(stop, **run_kwargs, own_process=True), None)
         finally:
             bus.shutdown()
     except Exception as exc:

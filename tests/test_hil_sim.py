@@ -8,9 +8,11 @@ written out here from its definition; a tiny master speaks the protocol through
 from __future__ import annotations
 
 import dataclasses
+import gc
 import itertools
 import math
 import socket
+import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -24,6 +26,7 @@ from hil_sim.node import (
     EXIT_IDLE,
     EXIT_START_TIMEOUT,
     EXIT_STOP_EVENT,
+    PlantNode,
     PlantThread,
     spawn_plant,
     start_plant_thread,
@@ -531,3 +534,29 @@ def test_lockstep_across_processes_over_udp_multicast() -> None:
         proc.stop(WAIT_S)
         bus.shutdown()
     assert not proc.is_alive()
+
+
+def test_a_plant_in_a_process_of_its_own_keeps_the_gc_discipline(plant_bus: can.BusABC) -> None:
+    """`run(own_process=True)` in real time (the CLI's and `spawn_plant`'s plant): automatic
+    collection off while it serves, no full collection, the pauses in its statistics, and
+    automatic collection back on afterwards; a plant thread beside a controller leaves the
+    collector to the loop (no statistics)."""
+    node = PlantNode(plant_bus, Config(), lockstep=False)
+    stop, seen = threading.Event(), []
+
+    def watch() -> None:  # what the collector does while the node serves
+        time.sleep(0.2)
+        seen.append(gc.isenabled())
+        stop.set()
+
+    threading.Thread(target=watch, daemon=True).start()
+    assert gc.isenabled()
+    stats = node.run(stop, idle_timeout_s=None, own_process=True)
+    assert seen == [False] and gc.isenabled()
+    assert stats.exit_reason == EXIT_STOP_EVENT and stats.steps > 0
+    assert stats.gc is not None and stats.gc["gen2_collections"] == 0
+    assert "gc pauses" in stats.summary()
+    other = PlantNode(plant_bus, Config(), lockstep=False)
+    stop2 = threading.Event()
+    threading.Timer(0.1, stop2.set).start()
+    assert other.run(stop2, idle_timeout_s=None).gc is None
