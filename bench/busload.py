@@ -43,3 +43,27 @@ def bench_bus_load(s: Settings) -> list[Row]:
         )
         rows.append((name, pct, "%", note))
     return rows
+
+
+# issue 14's targets: packed ≤ 80 % at 1 kHz on 1 Mbit/s; fd ≤ 40 % at 1 / 5 Mbit/s
+FRAME_SET_TARGETS = {"packed": (1e6, None, 0.80), "fd": (1e6, 5e6, 0.40)}
+
+
+def bench_frame_set_load(s: Settings) -> list[Row]:
+    """Bus load of the packed and fd frame sets (dbc/ssmp-packed.dbc, dbc/ssmp-fd.dbc) at
+    1 kHz, computed by `busload.bus_load` (worst-case stuffing, answers every cycle)."""
+    rows: list[Row] = []
+    for name, (bitrate, data, target) in FRAME_SET_TARGETS.items():
+        p = SsmpProtocol(frame_set=name)
+        load = busload.bus_load(p, 1000.0, bitrate, data)
+        plain = busload.bus_load(p, 1000.0, bitrate, data, stuffing=False)
+        rates = f"{bitrate / 1e6:g}" + (f" / {data / 1e6:g}" if data else "") + " Mbit/s"
+        met = "met" if load <= target else "missed"
+        note = (
+            f"target ≤ {100 * target:g} %: {met}; {len(p.torque) + 1 + len(p.feedback) + 2} "
+            f"frames/cycle"
+            + (f" + {len(p.status)} status every 10th" if p.status else "")
+            + f"; no stuffing {100 * plain:.1f} %"
+        )
+        rows.append((f"bus load {name} set 1 kHz at {rates}", 100 * load, "%", note))
+    return rows

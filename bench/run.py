@@ -25,7 +25,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from busload import bench_bus_load
+from busload import bench_bus_load, bench_frame_set_load
 from can_cycle import bench_can_cycle, bench_cycle_floor
 from common import Row, Settings, bench_load_average, format_table, settings, write_json
 from core import (
@@ -49,6 +49,7 @@ BENCHMARKS: list[Callable[[Settings], list[Row]]] = [
     bench_lockstep_sil,
     bench_sil_realtime,
     bench_bus_load,
+    bench_frame_set_load,
     bench_sweep_throughput,
     bench_drivers,
     bench_load_average,

@@ -102,8 +102,14 @@ def _sil_run(rate_hz: float, s: Settings, bus: str = "udp", extra: tuple = ()) -
 
 def bench_sil_realtime(s: Settings) -> list[Row]:
     """`ssmp sil` in real time: over udp (plant in its own process) at 500 Hz and 1 kHz,
-    and on virtual (plant in a thread) at 1 kHz."""
-    return _sil_run(500.0, s) + _sil_run(1000.0, s) + _sil_run(1000.0, s, "virtual")
+    and on virtual (plant in a thread) at 1 kHz, with the classic and the packed frame set
+    (issue 14: < 10 overruns per 10,000 cycles at 1 kHz on virtual with the packed set)."""
+    return (
+        _sil_run(500.0, s)
+        + _sil_run(1000.0, s)
+        + _sil_run(1000.0, s, "virtual")
+        + _sil_run(1000.0, s, "virtual", ("--frame-set", "packed"))
+    )
 
 
 def bench_lockstep_sil(s: Settings) -> list[Row]:

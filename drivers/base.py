@@ -74,6 +74,12 @@ class MotorDriver(ABC):
 
         How `replay --check` reads the torques a log says were sent."""
 
+    def setpoints(self, msg: can.Message) -> list[tuple[int, float]]:
+        """Every (wheel, N·m) enabled set-point `msg` carries (a frame of several wheels'
+        commands has several): `setpoint`'s one, or none."""
+        point = self.setpoint(msg)
+        return [] if point is None else [point]
+
     @abstractmethod
     def quantised(self, wheel: int, tau_Nm: float) -> float:
         """The wheel torque (N·m) the drive receives for `tau_Nm`, after encoding."""

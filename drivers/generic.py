@@ -1,7 +1,11 @@
-"""The generic driver: the project's own protocol of dbc/ssmp.dbc."""
+"""The generic driver: the project's own protocol of dbc/ssmp.dbc, in one of its frame
+sets (`drives.frame_set`): `GenericDriver` for ``classic``, `MultiWheelDriver` for
+``packed`` and ``fd`` (one command frame for the four wheels, a frame per dual-axis
+drive back)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import can
@@ -11,10 +15,13 @@ from ssmp_ctrl.params import Config
 from ssmp_ctrl.protocol.codec import CodecError
 from ssmp_ctrl.protocol.frames import (
     DriveFault,
+    DriveFeedback,
     DriveState,
+    DriveStatus,
     FrameError,
     SsmpProtocol,
     TorqueCommand,
+    TorqueCommands,
     WheelFeedback,
 )
 
@@ -22,12 +29,22 @@ from .base import MotorDriver, NodeReport, PeriodMeter, Probe, Sender
 
 
 def address_space(cfg: Config) -> dict[int, str]:
-    """CAN ID → what the four generic drives use it for: their SSMP_TorqueCmd and
-    SSMP_Feedback frames (a base in [frames] + the node ID)."""
-    f, ids = cfg.frames, {}
-    for i, n in enumerate(cfg.drives.node_ids):
-        ids[f.torque_cmd_base + n] = f"node {n} SSMP_TorqueCmd_W{i + 1}"
-        ids[f.feedback_base + n] = f"node {n} SSMP_Feedback_W{i + 1}"
+    """CAN ID → what the generic drives use it for. Classic: their SSMP_TorqueCmd and
+    SSMP_Feedback frames (a base in [frames] + the node ID); packed and fd: the command
+    frame and each dual-axis drive's frames (a base + the DBC's offset)."""
+    from ssmp_ctrl.protocol.framesets import LAYOUTS, frame_ids, load_messages
+
+    f, ids, d = cfg.frames, {}, cfg.drives
+    if d.frame_set == "classic":
+        for i, n in enumerate(d.node_ids):
+            ids[f.torque_cmd_base + n] = f"node {n} SSMP_TorqueCmd_W{i + 1}"
+            ids[f.feedback_base + n] = f"node {n} SSMP_Feedback_W{i + 1}"
+        return ids
+    layout = LAYOUTS[d.frame_set]
+    where = frame_ids(load_messages(d.frame_set), f, d.node_ids)
+    for name, wheels in (*layout.torque, *layout.feedback, *layout.status):
+        who = "both drives" if len(wheels) == 4 else ("left", "right")[wheels[0] >= 2] + " drive"
+        ids[where[name]] = f"{who} {name}"
     return ids
 
 
@@ -175,20 +192,30 @@ class GenericProbe(Probe):
         self._last: list[WheelFeedback | None] = [None] * 4
         self._bad = [0] * 4
         self._period = [PeriodMeter() for _ in range(4)]
+        self._status = [0] * 4  # packed: the last SSMP_PackedStatus fault codes
 
     def handle(self, msg: can.Message) -> bool:
         codec = self.protocol.codec(msg.arbitration_id)
-        if msg.is_remote_frame or codec is None or codec not in self.protocol.feedback:
+        p = self.protocol
+        if msg.is_remote_frame or codec is None or codec not in (*p.feedback, *p.status):
             return False
-        wheel = self.protocol.feedback.index(codec)
         try:
-            fb = codec.decode(msg)
+            frame = codec.decode(msg)
         except FrameError:
-            self._bad[wheel] += 1
+            for wheel in codec.wheels:
+                self._bad[wheel] += 1
             return True
-        assert isinstance(fb, WheelFeedback)
-        self._last[wheel] = fb
-        self._period[wheel].seen(msg.timestamp)
+        if isinstance(frame, DriveStatus):  # packed: the fault codes of its wheels
+            for wheel, code in zip(frame.wheels, frame.fault_code, strict=True):
+                self._status[wheel] = code
+            return True
+        fbs = frame.feedback if isinstance(frame, DriveFeedback) else (frame,)
+        for fb in fbs:
+            assert isinstance(fb, WheelFeedback)
+            if fb.fault_code < 0:  # packed fast frame: the code from the status frame
+                fb = dataclasses.replace(fb, fault_code=self._status[fb.wheel])
+            self._last[fb.wheel] = fb
+            self._period[fb.wheel].seen(msg.timestamp)
         return True
 
     def ask(self, bus: Sender, timeout_s: float) -> None:
@@ -215,3 +242,127 @@ class GenericProbe(Probe):
                     r.problem = f"{self._bad[i]} feedback frames failed their DLC/checksum check"
             out.append(r)
         return out
+
+
+class MultiWheelDriver(GenericDriver):
+    """The packed and fd frame sets: one command frame for the four wheels per cycle;
+    back, one feedback frame per dual-axis drive (two wheels), and with packed a status
+    frame per drive (measured torque, fault codes) every 10th cycle and on a change.
+
+    Each wheel keeps its own state as with `GenericDriver`: a feedback frame updates
+    both its wheels (its Counter is both wheels' counter), a frame failing its check or
+    with an implausible speed counts as bad for both. Packed: the fault code and
+    measured torque are the last status frame's (the drives send it before the fast
+    frame whose state changed, so a FAULT arrives with its reason)."""
+
+    def __init__(
+        self,
+        bus: Sender,
+        protocol: SsmpProtocol,
+        counts_per_rev: int,
+        max_speed_rad_s: float = math.inf,
+    ):
+        super().__init__(bus, protocol, counts_per_rev, max_speed_rad_s)
+        if protocol.frame_set == "classic":
+            raise ValueError("MultiWheelDriver serves the packed and fd frame sets")
+        fields = protocol.feedback_fields
+        k = len(fields)
+        at = {f: i for i, f in enumerate(fields)}
+        # feedback ID → (decode, wheels, values per wheel, field positions, is status)
+        self._rx = {
+            c.frame_id: (c.compiled.decode, c.wheels, k, at, False) for c in protocol.feedback
+        }
+        self._rx |= {
+            c.frame_id: (c.compiled.decode, c.wheels, 2, {}, True) for c in protocol.status
+        }
+        self._torque = [0.0] * 4  # packed: the last status frame's measured torques
+        self._code = [0] * 4  # packed: the last status frame's fault codes
+        cmd = protocol.torque[0]
+        self._cmd = can.Message(
+            arbitration_id=cmd.frame_id, data=bytes(cmd.length), is_extended_id=False,
+            is_fd=cmd.is_fd, bitrate_switch=cmd.is_fd,
+        )  # fmt: skip
+        self._encode_cmd = cmd.encode_values
+
+    def handle(self, msg: can.Message, now_s: float) -> bool:
+        entry = self._rx.get(msg.arbitration_id)
+        if entry is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            return False
+        decode, wheels, k, at, status = entry
+        try:
+            values = decode(msg.data)
+            if not status:
+                i = at["WheelSpeed"]
+                for j in range(len(wheels)):
+                    speed = values[k * j + i]
+                    if not abs(speed) <= self.max_speed_rad_s:
+                        raise FrameError(f"wheel speed {speed} rad/s is implausible")
+        except (CodecError, FrameError) as exc:
+            self.rejected += 1
+            for wheel in wheels:
+                self.rejections.append((wheel, str(exc)))
+                self.wheels[wheel].bad_in_row += 1
+            return True
+        if status:
+            for j, wheel in enumerate(wheels):
+                self._torque[wheel] = values[2 * j]
+                self._code[wheel] = values[2 * j + 1]
+                self.wheels[wheel].torque_Nm = values[2 * j]
+            return True
+        counter = values[-1]
+        full = "FaultCode" in at
+        for j, wheel in enumerate(wheels):
+            v = values[k * j : k * (j + 1)]
+            self._update(
+                wheel,
+                v[at["EncoderCount"]],
+                v[at["WheelSpeed"]],
+                v[at["TorqueMeasured"]] if full else self._torque[wheel],
+                v[at["DriveState"]],
+                v[at["FaultCode"]] if full else self._code[wheel],
+                counter,
+                now_s,
+            )
+        return True
+
+    def setpoint(self, msg: can.Message) -> tuple[int, float] | None:
+        """The first wheel's: use `setpoints` for all four."""
+        points = self.setpoints(msg)
+        return points[0] if points else None
+
+    def setpoints(self, msg: can.Message) -> list[tuple[int, float]]:
+        codec = self.protocol.codec(msg.arbitration_id)
+        if codec is None or codec not in self.protocol.torque:
+            return []
+        try:
+            cmds = codec.decode(msg)
+        except FrameError:
+            return []
+        assert isinstance(cmds, TorqueCommands)
+        return [(c.wheel, c.torque_Nm) for c in cmds.commands if c.enable]
+
+    def quantised(self, wheel: int, tau_Nm: float) -> float:
+        torques = [0.0] * 4
+        torques[wheel] = tau_Nm
+        (msg,) = self.protocol.encode_torques(torques, [True] * 4, 0)
+        cmds = self.protocol.decode(msg)
+        assert isinstance(cmds, TorqueCommands)
+        return cmds.commands[wheel].torque_Nm
+
+    def write(self, tau_Nm: WheelTorques, enable: bool) -> None:
+        counter = self._tx_counter
+        self._tx_counter = (counter + 1) & 0xF
+        msg, on = self._cmd, int(enable)
+        if enable:
+            msg.data = self._encode_cmd(*tau_Nm, on, on, on, on, counter)
+        else:
+            msg.data = self._encode_cmd(0.0, 0.0, 0.0, 0.0, 0, 0, 0, 0, counter)
+        self.bus.send(msg)
+
+    def enable(self) -> None:
+        """Enable with zero torque; a wheel in FAULT COMMAND_TIMEOUT gets Enable = 0, its reset."""
+        counter = self._tx_counter
+        self._tx_counter = (counter + 1) & 0xF
+        on = [int(c != DriveFault.COMMAND_TIMEOUT) for c in self._fault_code]
+        self._cmd.data = self._encode_cmd(0.0, 0.0, 0.0, 0.0, *on, counter)
+        self.bus.send(self._cmd)

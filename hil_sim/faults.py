@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 import can
 
 from ssmp_ctrl.params import Config, ConfigError
-from ssmp_ctrl.protocol.frames import DriveFault, DriveState, SsmpProtocol
+from ssmp_ctrl.protocol.frames import DriveFault, DriveState, protocol_for
 
 PLANT, CONTROLLER = "plant", "controller"
 TARGETS = ("all", "fb", "loc", "w1", "w2", "w3", "w4")
@@ -320,11 +320,15 @@ class FaultInjector:
         self.lockstep = lockstep
         self.side = side
         self.clock = clock
-        self.protocol = SsmpProtocol(cfg.frames, cfg.drives.node_ids)
+        self.protocol = protocol_for(cfg)
         self.dt_s = 1.0 / cfg.controller.rate_hz
         p = self.protocol
         self._fb_ids = [c.frame_id for c in p.feedback]
-        self._wheel_ids = self._silent_ids = [frozenset({i}) for i in self._fb_ids]
+        # wheel → the feedback frame(s) carrying it (packed, fd: its drive's, both wheels)
+        self._wheel_ids = self._silent_ids = [
+            frozenset(c.frame_id for c in (*p.feedback, *p.status) if w in c.wheels)
+            for w in range(4)
+        ]
         drive_ids: frozenset[int] = frozenset()  # IDs of the drives' protocol, not foreign
         if cfg.drives.driver == "odrive":  # the axes' own frames (hil_sim.odrive_axis)
             from .odrive_axis import fault_frame_ids
@@ -564,11 +568,15 @@ class FaultInjector:
         if codec is None or codec not in self.protocol.feedback or len(msg.data) != codec.length:
             return None
         values = codec.message.decode(bytes(msg.data), decode_choices=False)
-        if s.kind == "range":
-            values["WheelSpeed"] = s.value
-        else:
-            values["DriveState"] = int(DriveState.FAULT)
-            values["FaultCode"] = int(s.value or DriveFault.INTERNAL)
+        # every wheel of the frame (packed, fd: both wheels of the drive's frame; packed
+        # fast frames carry no FaultCode: the state alone)
+        for name in list(values):
+            if s.kind == "range" and name.startswith("WheelSpeed"):
+                values[name] = s.value
+            elif s.kind != "range" and name.startswith("DriveState"):
+                values[name] = int(DriveState.FAULT)
+            elif s.kind != "range" and name.startswith("FaultCode"):
+                values[name] = int(s.value or DriveFault.INTERNAL)
         return codec.encode(values)  # type: ignore[arg-type]
 
     def _timing(self, msg: can.Message, t: float | None, timeout: float | None) -> None:

@@ -62,11 +62,13 @@ from ssmp_ctrl.protocol.frames import (
     Heartbeat,
     LocPose,
     LocVelocity,
-    SsmpProtocol,
     Sync,
     TorqueCommand,
+    TorqueCommands,
     WheelFeedback,
+    protocol_for,
 )
+from ssmp_ctrl.protocol.framesets import STATUS_EVERY
 from ssmp_ctrl.runtime.gc_policy import GcDiscipline
 from ssmp_ctrl.sim.plant import Plant, PlantState
 
@@ -173,7 +175,7 @@ class PlantNode:
         self.cfg = cfg
         self.lockstep = lockstep
         self.spin_s = spin_s
-        self.protocol = SsmpProtocol(cfg.frames, cfg.drives.node_ids)
+        self.protocol = protocol_for(cfg)
         self.plant = Plant(cfg.platform, cfg.plant.friction, cfg.plant.max_step_s)
         self.dt_s = 1.0 / cfg.controller.rate_hz
         params = MotorParams.from_config(cfg)
@@ -184,6 +186,11 @@ class PlantNode:
         self.estop_active = False
         self.controller_stopped = False  # last heartbeat was STOPPED, FAULT or ESTOP
         self._fb_counters = [0, 0, 0, 0]
+        # packed: the drives' status frames, every STATUS_EVERY-th feedback and at once
+        # when a fault code changes (dbc/ssmp-packed.dbc)
+        self._fb_sent = 0
+        self._status_counter = 0
+        self._status_codes: tuple[int, ...] | None = None
         self._loc_counter = 0
         self._grace_deadline: float | None = None
         self._recv_errors_in_row = 0
@@ -208,16 +215,18 @@ class PlantNode:
             st.rejected += 1
             return None
         with self._lock:
-            if isinstance(frame, TorqueCommand) and self.drives is not None:
+            if isinstance(frame, TorqueCommand | TorqueCommands) and self.drives is not None:
                 st.ignored += 1  # these drives do not speak dbc/ssmp.dbc
                 return None
-            if isinstance(frame, TorqueCommand):
+            if isinstance(frame, TorqueCommand | TorqueCommands):
                 st.torque_cmds += 1
-                motor = self.motors[frame.wheel]
-                if self.estop_active:
-                    motor.disable()
-                else:
-                    motor.command(frame.torque_Nm, frame.enable)
+                cmds = frame.commands if isinstance(frame, TorqueCommands) else (frame,)
+                for cmd in cmds:
+                    motor = self.motors[cmd.wheel]
+                    if self.estop_active:
+                        motor.disable()
+                    else:
+                        motor.command(cmd.torque_Nm, cmd.enable)
             elif isinstance(frame, Sync):
                 st.syncs += 1
             elif isinstance(frame, Heartbeat):
@@ -291,7 +300,15 @@ class PlantNode:
             counters = tuple(self._fb_counters)  # type: ignore[assignment]
             self._fb_counters = [(c + 1) & 0xF for c in self._fb_counters]
         with self._lock:
-            msgs = [self.protocol.encode_feedback(self.feedback(w, counters[w])) for w in range(4)]
+            fbs = [self.feedback(w, counters[w]) for w in range(4)]
+            status = False
+            if self.protocol.status:  # packed: every STATUS_EVERY-th, or on a new fault code
+                codes = tuple(fb.fault_code for fb in fbs)
+                status = self._fb_sent % STATUS_EVERY == 0 or codes != self._status_codes
+                self._status_codes = codes
+                self._fb_sent += 1
+            msgs = self.protocol.encode_feedbacks(fbs, status, self._status_counter)
+            self._status_counter = (self._status_counter + status) & 0xF
         self._send(msgs)
 
     def send_localization(self, counter: int | None = None) -> None:
@@ -491,7 +508,7 @@ class PlantNode:
                     self.drives.answer()  # the drives' TPDOs for this SYNC, state as it is
                 if frame.control:
                     last_ctrl = monotonic()
-            elif isinstance(frame, TorqueCommand | Sync | Heartbeat):
+            elif isinstance(frame, TorqueCommand | TorqueCommands | Sync | Heartbeat):
                 last_ctrl = monotonic()
 
 

@@ -33,10 +33,12 @@ _STRICT = ConfigDict(extra="forbid")
 FrictionModel = Literal["coulomb", "paper", "none"]
 LawName = Literal["paper", "slip-aware", "baseline"]
 DriverName = Literal["generic", "cia402", "odrive"]
+FrameSetName = Literal["classic", "packed", "fd"]  # the generic driver's (dbc/ssmp*.dbc)
 TrajectoryName = Literal["circle", "square", "smooth-square", "figure8", "line"]
 FRICTION_MODEL_NAMES: tuple[str, ...] = get_args(FrictionModel)
 LAWS: tuple[str, ...] = get_args(LawName)
 DRIVERS: tuple[str, ...] = get_args(DriverName)
+FRAME_SETS: tuple[str, ...] = get_args(FrameSetName)
 TRAJECTORIES: tuple[str, ...] = get_args(TrajectoryName)
 
 
@@ -236,9 +238,16 @@ class Drives:
     """The four wheel drivers: protocol, node IDs (wheels 1–4), encoder, time-outs.
 
     `driver` picks the protocol (ssmp_ctrl.runtime.session.make_driver) and, in the SIL plant,
-    the drives it emulates: ``generic`` (dbc/ssmp.dbc), ``cia402``, ``odrive``."""
+    the drives it emulates: ``generic`` (dbc/ssmp.dbc), ``cia402``, ``odrive``.
+
+    `frame_set` picks the generic protocol's frames (ssmp_ctrl.protocol.framesets):
+    ``classic`` (dbc/ssmp.dbc, a frame per wheel at the node IDs), ``packed``
+    (dbc/ssmp-packed.dbc: one command frame, two dual-axis drives; classic CAN at 1 kHz)
+    or ``fd`` (dbc/ssmp-fd.dbc: CAN FD, needs an FD bus, `bus.fd`); the last two ignore
+    `node_ids`."""
 
     driver: DriverName = "generic"
+    frame_set: FrameSetName = "classic"
     node_ids: tuple[NodeId, NodeId, NodeId, NodeId] = (1, 2, 3, 4)
     encoder_counts_per_rev: Annotated[int, Field(gt=0, strict=True)] = 4096
     enable_timeout_s: Positive = 2.0  # ENABLING → all drives ENABLED, else FAULT
@@ -252,6 +261,13 @@ class Drives:
     gear_ratio: Positive = 1.0  # motor revolutions per wheel revolution (cia402, odrive)
     cia402: Cia402 = Cia402()
     odrive: ODrive = ODrive()
+
+    def __post_init__(self) -> None:
+        if self.frame_set != "classic" and self.driver != "generic":
+            raise ValueError(
+                f"frame_set = {self.frame_set!r} is a frame set of the generic protocol, "
+                f"not of driver = {self.driver!r} (use frame_set = 'classic')"
+            )
 
 
 @dataclass(frozen=True, config=_STRICT)

@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 from dbc import dbc_path
 from ssmp_ctrl.protocol.codec import CodecError, compile_message
 
-DBCS = ["ssmp.dbc", "odrive-cansimple.dbc"]
+DBCS = ["ssmp.dbc", "ssmp-packed.dbc", "ssmp-fd.dbc", "odrive-cansimple.dbc"]
 MESSAGES = [
     (name, m)
     for name in DBCS

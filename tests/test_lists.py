@@ -18,6 +18,7 @@ from ssmp_ctrl.core.trajectory import CLOSED_TRAJECTORIES, TRAJECTORY_CLASSES
 from ssmp_ctrl.errors import ConfigError
 from ssmp_ctrl.params import (
     DRIVERS,
+    FRAME_SETS,
     FRICTION_MODEL_NAMES,
     LAWS,
     TRAJECTORIES,
@@ -25,6 +26,7 @@ from ssmp_ctrl.params import (
     load_config,
 )
 from ssmp_ctrl.protocol.frames import SsmpProtocol
+from ssmp_ctrl.protocol.framesets import LAYOUTS
 from ssmp_ctrl.runtime.session import make_driver
 
 
@@ -44,12 +46,19 @@ def test_argparse_choices_are_the_params_lists(command: str) -> None:
     assert c["law"] == LAWS
     if command == "sil":
         assert c["driver"] == DRIVERS
+        assert c["frame_set"] == FRAME_SETS
+
+
+@pytest.mark.parametrize("command", ["sil", "plant", "run", "frames", "check"])
+def test_every_driver_option_has_the_frame_sets(command: str) -> None:
+    assert _choices(command)["frame_set"] == FRAME_SETS
 
 
 def test_factories_cover_exactly_the_lists() -> None:
     assert tuple(FRICTION_MODELS) == FRICTION_MODEL_NAMES
     assert tuple(LAW_CLASSES) == LAWS
     assert tuple(TRAJECTORY_CLASSES) == TRAJECTORIES
+    assert tuple(LAYOUTS) == FRAME_SETS
     assert set(CLOSED_TRAJECTORIES) <= set(TRAJECTORIES)
 
 
@@ -80,6 +89,7 @@ def test_every_driver_has_a_driver_and_an_emulation() -> None:
     [
         ("controller.law", LAWS),
         ("drives.driver", DRIVERS),
+        ("drives.frame_set", FRAME_SETS),
         ("plant.friction.model", FRICTION_MODEL_NAMES),
     ],
 )

@@ -110,6 +110,7 @@ native_possible() {
     af_can_works || return 1
     ip link add dev vcan0 type vcan 2>/dev/null || return 1
     CREATED_VCAN=1
+    ip link set vcan0 mtu 72 2>/dev/null || true  # CAN FD too (the fd frame set)
     ip link set up vcan0
 }
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from ssmp_ctrl.cli.options import add_driver_option, with_driver
 from ssmp_ctrl.params import load_config
-from ssmp_ctrl.runtime.bus import add_bus_options, bus_from_args, open_bus, resolve
+from ssmp_ctrl.runtime.bus import add_bus_options, bus_from_args, check_fd, open_bus, resolve
 
 EXIT_READY, EXIT_NOT_READY = 0, 1
 
@@ -28,6 +28,7 @@ def run(name: str, args: argparse.Namespace) -> int:
     cfg = with_driver(load_config(args.config), args)
     bus_cfg = bus_from_args(cfg.bus, args)
     cfg = dataclasses.replace(cfg, bus=bus_cfg)
+    check_fd(cfg.drives.frame_set, bus_cfg)
     bus = open_bus(bus_cfg)
     try:
         report = preflight(cfg, bus, max(args.listen, 0.0))

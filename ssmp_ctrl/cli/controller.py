@@ -7,7 +7,7 @@ import contextlib
 
 from ssmp_ctrl.cli.options import ensure_out_dir, initial_pose, print_summary
 from ssmp_ctrl.params import Config
-from ssmp_ctrl.runtime.bus import bus_channel, open_bus, resolve
+from ssmp_ctrl.runtime.bus import bus_channel, check_fd, open_bus, resolve
 from ssmp_ctrl.runtime.session import RunSpec
 
 
@@ -151,6 +151,7 @@ def controller_run(
     from ssmp_ctrl.runtime.session import exit_code, run_controller
 
     check_id_plan(cfg)  # before any plant starts or frame is sent
+    check_fd(cfg.drives.frame_set, bus_cfg)
     if args.log is not None:
         check_log_path(args.log)
     if getattr(args, "mcap", None) is not None:  # before the run, not after it

@@ -1,5 +1,6 @@
-"""`ssmp frames`: the frame table of dbc/ssmp.dbc at the configured IDs, as markdown;
-with `--driver`, the configuration's full ID map beside the driver's address space."""
+"""`ssmp frames`: the frame table of the configured frame set (dbc/ssmp.dbc, or
+`--frame-set` packed / fd) at the configured IDs, and its bus load, as markdown; with
+`--driver`, the configuration's full ID map beside the driver's address space."""
 
 from __future__ import annotations
 
@@ -16,10 +17,12 @@ def add_arguments(name: str, p: argparse.ArgumentParser) -> None:
 
 
 def run(name: str, args: argparse.Namespace) -> int:
-    from ssmp_ctrl.protocol.frames import SsmpProtocol
+    from ssmp_ctrl.protocol.frames import protocol_for
 
     cfg = with_driver(load_config(args.config), args)
-    protocol = SsmpProtocol(cfg.frames, cfg.drives.node_ids)
+    protocol = protocol_for(cfg)
+    print(f"frame set: {protocol.frame_set} (dbc/{protocol.layout.dbc})")
+    print()
     print("| ID | frame | DLC | sender | signals (unit, resolution) |")
     print("|---|---|---|---|---|")
     for c in sorted(protocol.codecs, key=lambda c: c.frame_id):
@@ -27,10 +30,33 @@ def run(name: str, args: argparse.Namespace) -> int:
         sigs = ", ".join(
             f"{s.name} ({s.unit + ', ' if s.unit else ''}{s.scale:g})" for s in m.signals
         )
-        print(f"| 0x{c.frame_id:03X} | {m.name} | {m.length} | {', '.join(m.senders)} | {sigs} |")
+        dlc = f"{m.length} FD" if c.is_fd else str(m.length)
+        print(f"| 0x{c.frame_id:03X} | {m.name} | {dlc} | {', '.join(m.senders)} | {sigs} |")
+    _bus_load(protocol, cfg.controller.rate_hz)
     if args.driver:
         return _id_map(cfg)
     return 0
+
+
+def _bus_load(protocol, rate_hz: float) -> None:
+    """The set's worst-case bus load at the configured rate and at 1 kHz."""
+    from ssmp_ctrl.protocol.busload import bus_load
+
+    rates = [(1e6, None), (5e5, None)]
+    if protocol.is_fd:
+        rates = [(1e6, 5e6), (1e6, 2e6), (5e5, 2e6)]
+    names = [f"{a / 1e6:g}" + (f" / {d / 1e6:g}" if d else "") + " Mbit/s" for a, d in rates]
+    print()
+    print(
+        "Bus load, worst-case bit stuffing, drives and pose source answering every cycle, "
+        "heartbeat at 10 Hz" + (" (FD: arbitration / data bit rate, BRS)" if protocol.is_fd else "")
+    )
+    print()
+    print(f"| control rate | {' | '.join(names)} |")
+    print("|---|" + "---|" * len(rates))
+    for hz in sorted({rate_hz, 1000.0}):
+        loads = [f"{100 * bus_load(protocol, hz, a, d):.1f} %" for a, d in rates]
+        print(f"| {hz:g} Hz | {' | '.join(loads)} |")
 
 
 def _id_map(cfg) -> int:

@@ -14,6 +14,7 @@ from ssmp_ctrl.errors import ConfigError
 from ssmp_ctrl.output import ensure_out_dir, existing_file, out_dir
 from ssmp_ctrl.params import (
     DRIVERS,
+    FRAME_SETS,
     FRICTION_MODEL_NAMES,
     LAWS,
     TRAJECTORIES,
@@ -140,6 +141,13 @@ def add_driver_option(p: argparse.ArgumentParser) -> None:
         choices=DRIVERS,
         help="motor-driver protocol (default: drives.driver of the config, generic)",
     )
+    p.add_argument(
+        "--frame-set",
+        choices=FRAME_SETS,
+        help="the generic driver's frames: classic (dbc/ssmp.dbc), packed (ssmp-packed.dbc, "
+        "1 kHz on classic CAN), fd (ssmp-fd.dbc, CAN FD: with --fd) "
+        "(default: drives.frame_set of the config, classic)",
+    )
 
 
 def add_log_option(p: argparse.ArgumentParser) -> None:
@@ -175,9 +183,14 @@ def add_realtime_options(p: argparse.ArgumentParser) -> None:
 
 
 def with_driver(cfg: Config, args: argparse.Namespace) -> Config:
-    if getattr(args, "driver", None):
-        return dataclasses.replace(cfg, drives=dataclasses.replace(cfg.drives, driver=args.driver))
-    return cfg
+    """`--driver` and `--frame-set` on top of the config (validated together)."""
+    changes = {k: v for k in ("driver", "frame_set") if (v := getattr(args, k, None)) is not None}
+    if not changes:
+        return cfg
+    try:
+        return dataclasses.replace(cfg, drives=dataclasses.replace(cfg.drives, **changes))
+    except ValidationError as exc:
+        raise ConfigError(f"command line: {exc.errors()[0]['msg']}") from None
 
 
 def resolve_config(args: argparse.Namespace) -> Config:

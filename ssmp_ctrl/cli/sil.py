@@ -24,7 +24,7 @@ from ssmp_ctrl.cli.options import (
 )
 from ssmp_ctrl.errors import BusError
 from ssmp_ctrl.params import Config, load_config
-from ssmp_ctrl.runtime.bus import add_bus_options, bus_from_args, open_bus, resolve
+from ssmp_ctrl.runtime.bus import add_bus_options, bus_from_args, check_fd, open_bus, resolve
 
 PLANT_START_TIMEOUT_S = 300.0  # a child interpreter under emulation takes a minute to import
 
@@ -138,6 +138,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     cfg = with_driver(load_config(args.config), args)
     check_id_plan(cfg)
     bus_cfg = _auto(bus_from_args(cfg.bus, args))
+    check_fd(cfg.drives.frame_set, bus_cfg)
     if args.rate is not None:
         cfg = dataclasses.replace(
             cfg, controller=dataclasses.replace(cfg.controller, rate_hz=args.rate)

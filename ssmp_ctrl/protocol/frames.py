@@ -1,5 +1,10 @@
 """The ssmp CAN protocol: dbc/ssmp.dbc read with cantools, with the IDs of the config.
 
+The frame set (`drives.frame_set`, `ssmp_ctrl.protocol.framesets`) picks the DBC:
+``classic`` (dbc/ssmp.dbc, a torque and a feedback frame per wheel), ``packed``
+(dbc/ssmp-packed.dbc) or ``fd`` (dbc/ssmp-fd.dbc), whose wheel frames carry several
+wheels: they decode to `TorqueCommands`, `DriveFeedback` and `DriveStatus`.
+
 Both ends of the bus use this one module: the controller and generic driver, the SIL
 plant, the logger's decoder. Each message is compiled from its cantools definition
 when the DBC is loaded (`ssmp_ctrl.protocol.codec`); decoding never uses value tables;
@@ -9,7 +14,8 @@ a wheel) and fills in the checksum.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
 from pathlib import Path
@@ -18,10 +24,13 @@ import can
 import cantools
 
 from dbc import dbc_path
-from ssmp_ctrl.params import ConfigError, Frames
+from ssmp_ctrl.params import Config, ConfigError, Frames
 from ssmp_ctrl.protocol.codec import CodecError, compile_message
+from ssmp_ctrl.protocol.framesets import LAYOUTS, SHARED, frame_ids, messages_of
 
 WHEELS = 4
+FEEDBACK_FIELDS = ("EncoderCount", "WheelSpeed", "TorqueMeasured", "DriveState", "FaultCode")
+STATUS_FIELDS = ("TorqueMeasured", "FaultCode")  # packed: SSMP_PackedStatus, per wheel
 REQUIRED_MESSAGES = (
     *(f"SSMP_TorqueCmd_W{i}" for i in range(1, 5)),
     *(f"SSMP_Feedback_W{i}" for i in range(1, 5)),
@@ -136,7 +145,35 @@ class EStop:
     counter: int
 
 
-Frame = TorqueCommand | WheelFeedback | LocPose | LocVelocity | Sync | SimStep | Heartbeat | EStop
+@dataclass(frozen=True)
+class TorqueCommands:
+    """packed, fd: the one command frame of a cycle, the four wheels' commands."""
+
+    commands: tuple[TorqueCommand, ...]
+
+
+@dataclass(frozen=True)
+class DriveFeedback:
+    """packed, fd: one dual-axis drive's feedback frame, its wheels' feedback. In the
+    packed fast frame, torque_Nm is nan and fault_code -1: they are in `DriveStatus`."""
+
+    feedback: tuple[WheelFeedback, ...]
+
+
+@dataclass(frozen=True)
+class DriveStatus:
+    """packed: a drive's status frame, measured torque and fault code of its wheels."""
+
+    wheels: tuple[int, ...]
+    torque_Nm: tuple[float, ...]
+    fault_code: tuple[int, ...]
+    counter: int
+
+
+Frame = (
+    TorqueCommand | WheelFeedback | LocPose | LocVelocity | Sync | SimStep | Heartbeat | EStop
+    | TorqueCommands | DriveFeedback | DriveStatus
+)  # fmt: skip
 
 
 class FrameError(ValueError):
@@ -167,6 +204,8 @@ class _Codec:
         self.build = build
         self.length = message.length
         self.order = order
+        self.is_fd = bool(message.is_fd)  # sent as CAN FD with bit-rate switch
+        self.wheels: tuple[int, ...] = ()  # the wheels a wheel frame carries (0..3)
         has_checksum = any(s.name == "Checksum" for s in message.signals)
         self.compiled = compile_message(
             message, frame_id, "Checksum" if has_checksum else None, order
@@ -177,8 +216,15 @@ class _Codec:
 
     def encode(self, values: dict[str, float]) -> can.Message:
         """The frame of the named signal `values` (the checksum is filled in)."""
-        data = self.encode_values(*(values[n] for n in self.order))
-        return can.Message(arbitration_id=self.frame_id, data=data, is_extended_id=False)
+        return self.message_of(self.encode_values(*(values[n] for n in self.order)))
+
+    def message_of(self, data: bytes | bytearray) -> can.Message:
+        """A frame of this codec's ID carrying `data` (CAN FD with BRS for an FD message)."""
+        fd = self.is_fd
+        return can.Message(
+            arbitration_id=self.frame_id, data=data, is_extended_id=False,
+            is_fd=fd, bitrate_switch=fd,
+        )  # fmt: skip
 
     def decode(self, msg: can.Message) -> Frame:
         try:
@@ -188,19 +234,35 @@ class _Codec:
 
 
 class SsmpProtocol:
-    """Encoders and decoders of every ssmp frame, at the IDs of `frames` and `node_ids`."""
+    """Encoders and decoders of every ssmp frame, at the IDs of `frames` and `node_ids`
+    (node IDs: the classic set only), of the frame set `frame_set`.
+
+    `torque`, `feedback` and `status` are the wheel frames' codecs (each with the
+    `wheels` it carries): classic four, four and none; packed one, two and two; fd one,
+    two and none."""
 
     def __init__(
         self,
         frames: Frames | None = None,
         node_ids: tuple[int, int, int, int] = (1, 2, 3, 4),
         dbc_file: str | Path | None = None,
+        frame_set: str = "classic",
     ):
         frames = frames or Frames()
-        path = str(dbc_file or dbc_path())
+        if frame_set not in LAYOUTS:
+            raise ConfigError(f"unknown frame set {frame_set!r}; choose from {', '.join(LAYOUTS)}")
+        self.frame_set = frame_set
+        self.layout = layout = LAYOUTS[frame_set]
+        self.is_fd = layout.fd
+        path = str(dbc_file or dbc_path(layout.dbc))
+        required = (
+            REQUIRED_MESSAGES
+            if frame_set == "classic"
+            else (*SHARED, *(n for n, _ in (*layout.torque, *layout.feedback, *layout.status)))
+        )
         try:
             self.database = cantools.database.load_file(path, strict=True)
-            for name in REQUIRED_MESSAGES:
+            for name in required:
                 self.database.get_message_by_name(name)
         except (
             OSError,
@@ -223,25 +285,14 @@ class SsmpProtocol:
         feedback_order = (
             "EncoderCount", "WheelSpeed", "TorqueMeasured", "DriveState", "FaultCode", "Counter",
         )  # fmt: skip
+        self.status: list[_Codec] = []
         try:
-            self.torque = [
-                _Codec(
-                    get(f"SSMP_TorqueCmd_W{i + 1}"),
-                    frames.torque_cmd_base + n,
-                    torque_order,
-                    torque(i),
+            if frame_set != "classic":
+                self._wheel_codecs(frames, node_ids)
+            else:
+                self._classic_codecs(
+                    frames, node_ids, torque, feedback, torque_order, feedback_order
                 )
-                for i, n in enumerate(node_ids)
-            ]
-            self.feedback = [
-                _Codec(
-                    get(f"SSMP_Feedback_W{i + 1}"),
-                    frames.feedback_base + n,
-                    feedback_order,
-                    feedback(i),
-                )
-                for i, n in enumerate(node_ids)
-            ]
             self.loc_pose = _Codec(
                 get("SSMP_LocPose"), frames.loc_pose, ("X", "Y", "Phi", "Counter"), LocPose
             )
@@ -268,17 +319,95 @@ class SsmpProtocol:
         except (KeyError, ValueError) as exc:
             raise ConfigError(f"{path}: not a usable ssmp DBC: {exc}") from None
         codecs = [
-            *self.torque, *self.feedback, self.loc_pose, self.loc_velocity,
+            *self.torque, *self.feedback, *self.status, self.loc_pose, self.loc_velocity,
             self.sync, self.sim_step, self.heartbeat, self.estop,
         ]  # fmt: skip
         self._by_id = {c.frame_id: c for c in codecs}
-        encoder = self.feedback[0].message.get_signal_by_name("EncoderCount")
+        encoder = next(
+            s for s in self.feedback[0].message.signals if s.name.startswith("EncoderCount")
+        )
         self.encoder_modulo = 1 << encoder.length  # EncoderCount wraps modulo this
         if len(self._by_id) != len(codecs):
             raise ConfigError("frame IDs collide: check [frames] and drives.node_ids")
         beyond = [f"{c.message.name} 0x{c.frame_id:X}" for c in codecs if c.frame_id > 0x7FF]
         if beyond:
             raise ConfigError(f"frame IDs beyond 11 bits: {', '.join(beyond)}: check [frames]")
+
+    def _classic_codecs(self, frames, node_ids, torque, feedback, torque_order, feedback_order):
+        get = self.database.get_message_by_name
+        self.torque = [
+            _Codec(
+                get(f"SSMP_TorqueCmd_W{i + 1}"), frames.torque_cmd_base + n, torque_order, torque(i)
+            )
+            for i, n in enumerate(node_ids)
+        ]
+        self.feedback = [
+            _Codec(
+                get(f"SSMP_Feedback_W{i + 1}"),
+                frames.feedback_base + n,
+                feedback_order,
+                feedback(i),
+            )
+            for i, n in enumerate(node_ids)
+        ]
+        for i, c in enumerate((*self.torque, *self.feedback)):
+            c.wheels = (i % 4,)
+
+    def _wheel_codecs(self, frames: Frames, node_ids: tuple[int, int, int, int]) -> None:
+        """The packed or fd set's multi-wheel frames (signals named ``_W1`` .. ``_W4``)."""
+        layout = self.layout
+        ids = frame_ids(messages_of(layout.name, self.database), frames, node_ids)
+        get = self.database.get_message_by_name
+
+        def cmd(*v) -> Frame:
+            return TorqueCommands(
+                tuple(TorqueCommand(w, v[w], bool(v[4 + w]), v[8]) for w in range(4))
+            )
+
+        order = (*(f"Torque_W{w}" for w in range(1, 5)), *(f"Enable_W{w}" for w in range(1, 5)))
+        self.torque = [_Codec(get(n), ids[n], (*order, "Counter"), cmd) for n, _ in layout.torque]
+        self.torque[0].wheels = (0, 1, 2, 3)
+        fast = layout.status != ()  # packed: torque and fault code in the status frame
+        fields = ("EncoderCount", "WheelSpeed", "DriveState") if fast else FEEDBACK_FIELDS
+        self.feedback_fields = fields
+
+        def drive_feedback(wheels: tuple[int, ...]) -> Callable[..., Frame]:
+            k = len(fields)
+
+            def build(*v) -> Frame:
+                out = []
+                for j, w in enumerate(wheels):
+                    x = dict(zip(fields, v[k * j : k * (j + 1)], strict=True))
+                    out.append(
+                        WheelFeedback(
+                            w,
+                            x["EncoderCount"],
+                            x["WheelSpeed"],
+                            x.get("TorqueMeasured", math.nan),
+                            x["DriveState"],
+                            x.get("FaultCode", -1),
+                            v[-1],
+                        )
+                    )
+                return DriveFeedback(tuple(out))
+
+            return build
+
+        def drive_status(wheels: tuple[int, ...]) -> Callable[..., Frame]:
+            return lambda *v: DriveStatus(wheels, v[0:-1:2], v[1:-1:2], v[-1])
+
+        def wheel_order(names: tuple[str, ...], wheels: tuple[int, ...]) -> tuple[str, ...]:
+            return (*(f"{f}_W{w + 1}" for w in wheels for f in names), "Counter")
+
+        self.feedback = []
+        for n, wheels in layout.feedback:
+            c = _Codec(get(n), ids[n], wheel_order(fields, wheels), drive_feedback(wheels))
+            c.wheels = wheels
+            self.feedback.append(c)
+        for n, wheels in layout.status:
+            c = _Codec(get(n), ids[n], wheel_order(STATUS_FIELDS, wheels), drive_status(wheels))
+            c.wheels = wheels
+            self.status.append(c)
 
     @property
     def codecs(self) -> list[_Codec]:
@@ -290,10 +419,18 @@ class SsmpProtocol:
     # --- encoders -------------------------------------------------------------------------
     @staticmethod
     def _message(codec: _Codec, data: bytearray) -> can.Message:
-        return can.Message(arbitration_id=codec.frame_id, data=data, is_extended_id=False)
+        return codec.message_of(data)
+
+    def _classic_only(self, what: str) -> None:
+        if self.frame_set != "classic":
+            raise ValueError(
+                f"{what}: a classic-set frame; the {self.frame_set} set has "
+                "encode_torques and encode_feedbacks"
+            )
 
     def torque_payload(self, wheel: int, torque_Nm: float, enable: bool, counter: int):
         """The payload of `encode_torque` (for a driver that reuses its messages)."""
+        self._classic_only("encode_torque")
         return self.torque[wheel].encode_values(torque_Nm, int(enable), counter & 0xF)
 
     def encode_torque(self, wheel: int, torque_Nm: float, enable: bool, counter: int):
@@ -302,6 +439,7 @@ class SsmpProtocol:
         )
 
     def encode_feedback(self, fb: WheelFeedback) -> can.Message:
+        self._classic_only("encode_feedback")
         codec = self.feedback[fb.wheel]
         return self._message(
             codec,
@@ -339,6 +477,43 @@ class SsmpProtocol:
         e = self.estop
         return self._message(e, e.encode_values(int(active), counter & 0xF))
 
+    def encode_torques(
+        self, torques_Nm: Sequence[float], enables: Sequence[bool], counter: int
+    ) -> list[can.Message]:
+        """The torque command frames of one cycle: four (classic) or one (packed, fd)."""
+        if self.frame_set == "classic":
+            return [self.encode_torque(w, torques_Nm[w], enables[w], counter) for w in range(4)]
+        c = self.torque[0]
+        return [c.message_of(c.encode_values(*torques_Nm, *map(int, enables), counter & 0xF))]
+
+    def encode_feedbacks(
+        self, fbs: Sequence[WheelFeedback], status: bool = False, status_counter: int = 0
+    ) -> list[can.Message]:
+        """The feedback frames of the four wheels' `fbs` (in wheel order): classic four;
+        fd one per drive; packed one per drive, after the drives' status frames when
+        `status` (with `status_counter`). A multi-wheel frame's Counter is its first
+        wheel's."""
+        if self.frame_set == "classic":
+            return [self.encode_feedback(fb) for fb in fbs]
+        out = []
+        if status:
+            for c in self.status:
+                values = [v for w in c.wheels for v in (fbs[w].torque_Nm, fbs[w].fault_code)]
+                out.append(c.message_of(c.encode_values(*values, status_counter & 0xF)))
+        wrap = self.encoder_modulo
+        for c in self.feedback:
+            values = []
+            for w in c.wheels:
+                fb = fbs[w]
+                x = {
+                    "EncoderCount": fb.encoder_count % wrap, "WheelSpeed": fb.speed_rad_s,
+                    "TorqueMeasured": fb.torque_Nm, "DriveState": fb.drive_state,
+                    "FaultCode": fb.fault_code,
+                }  # fmt: skip
+                values += [x[f] for f in self.feedback_fields]
+            out.append(c.message_of(c.encode_values(*values, fbs[c.wheels[0]].counter & 0xF)))
+        return out
+
     # --- decoder --------------------------------------------------------------------------
     def decode(self, msg: can.Message) -> Frame | None:
         """The frame's meaning, or None for an ID that is not ours (or a remote/error frame).
@@ -348,3 +523,8 @@ class SsmpProtocol:
             return None
         codec = self._by_id.get(msg.arbitration_id)
         return None if codec is None else codec.decode(msg)
+
+
+def protocol_for(cfg: Config) -> SsmpProtocol:
+    """The protocol of a configuration: its [frames] IDs, node IDs and frame set."""
+    return SsmpProtocol(cfg.frames, cfg.drives.node_ids, frame_set=cfg.drives.frame_set)

@@ -95,8 +95,13 @@ class FrameSetMessages:
 
 def load_messages(name: str) -> FrameSetMessages:
     """The frame set `name` read from its DBC (strict), at the DBC's own IDs."""
+    db = cantools.database.load_file(str(dbc_path(LAYOUTS[name].dbc)), strict=True)
+    return messages_of(name, db)
+
+
+def messages_of(name: str, db: cantools.database.Database) -> FrameSetMessages:
+    """The messages of frame set `name` in the loaded `db`, by role."""
     layout = LAYOUTS[name]
-    db = cantools.database.load_file(str(dbc_path(layout.dbc)), strict=True)
     get = db.get_message_by_name
     return FrameSetMessages(
         layout,

@@ -50,6 +50,7 @@ from ssmp_ctrl.protocol.frames import (
     Sync,
     TorqueCommand,
     WheelFeedback,
+    protocol_for,
 )
 from ssmp_ctrl.reports import controller_death
 from ssmp_ctrl.runtime.bus import UDP_GROUP
@@ -330,7 +331,7 @@ def _run_lockstep(row: Row, out: Path, cfg: Config) -> FaultRun:
 def _result(row, result, summary, records, out, plant_error, wall, cfg) -> FaultRun:
     final = [e for e in summary["events"] if e["kind"] != "discarded"]
     event = final[-1] if final else None
-    facts = read_log_facts(out / "frames.log", SsmpProtocol(cfg.frames, cfg.drives.node_ids))
+    facts = read_log_facts(out / "frames.log", protocol_for(cfg))
     return FaultRun(
         row, result.state.name, result.reason.name, result.message,
         event["wheel"] if event else None, exit_code(result), summary, records, facts,

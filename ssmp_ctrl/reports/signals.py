@@ -14,9 +14,9 @@ from ssmp_ctrl.params import Config
 from ssmp_ctrl.protocol.frames import (
     LocPose,
     LocVelocity,
-    SsmpProtocol,
     TorqueCommand,
     WheelFeedback,
+    protocol_for,
 )
 from ssmp_ctrl.runtime.replay import read_log
 
@@ -25,7 +25,7 @@ WHEEL_NAMES = ("1 front-left", "2 rear-left", "3 front-right", "4 rear-right")
 
 def plot_signals(path: Path, cfg: Config, out: Path) -> list[Path]:
     """Path (LocPose), wheel torques (commanded and measured), wheel speeds, lateral slip."""
-    protocol = SsmpProtocol(cfg.frames, cfg.drives.node_ids)
+    protocol = protocol_for(cfg)
     series: dict[str, list[tuple[float, float]]] = defaultdict(list)
     xy: list[tuple[float, float]] = []
     t0 = None

@@ -100,6 +100,15 @@ def is_simulated(kwargs: dict) -> bool:
     return False
 
 
+def check_fd(frame_set: str, b: Bus) -> None:
+    """The fd frame set sends CAN FD frames: refuse a bus not opened for FD."""
+    if frame_set == "fd" and not b.fd:
+        raise BusError(
+            "drives.frame_set = fd sends CAN FD frames: open the bus for FD "
+            "(--fd, or bus.fd = true; a SocketCAN interface needs MTU 72)"
+        )
+
+
 def open_bus(b: Bus) -> can.BusABC:
     """Open the bus described by `b`, with a one-line error when that fails."""
     kwargs = resolve(b)

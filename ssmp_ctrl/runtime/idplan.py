@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 from ssmp_ctrl.errors import ConfigError
 from ssmp_ctrl.params import Config
-from ssmp_ctrl.protocol.frames import SsmpProtocol
+from ssmp_ctrl.protocol.frames import protocol_for
 
 # ssmp frames every driver shares: Frames field → DBC message name.
 OWN_FRAMES = {
@@ -48,7 +48,7 @@ class IdEntry:
 def id_map(cfg: Config) -> list[IdEntry]:
     """Every ID the configuration uses on the bus, sorted: the ssmp frames (each with
     the drive frame it collides with, if any) and the driver's address space."""
-    SsmpProtocol(cfg.frames, cfg.drives.node_ids)  # its own checks: duplicates, 11 bits
+    protocol_for(cfg)  # its own checks: duplicates, 11 bits
     space = driver_address_space(cfg)
     entries = [
         IdEntry(fid, name, "ssmp", space.get(fid))

@@ -25,7 +25,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ssmp_ctrl.errors import InputError
-from ssmp_ctrl.protocol.frames import ControllerState, FrameError, Heartbeat, SsmpProtocol, Sync
+from ssmp_ctrl.protocol.frames import (
+    ControllerState,
+    FrameError,
+    Heartbeat,
+    Sync,
+    protocol_for,
+)
 from ssmp_ctrl.runtime.replay import _NoBus, load_run_info, read_log
 from ssmp_ctrl.runtime.session import make_driver
 
@@ -79,7 +85,7 @@ def export_mcap(run_dir: Path, out: Path, log_path: Path | None = None) -> dict[
     Writer, R = import_extras()
     cfg, _ = load_run_info(run_dir / "run.json")
     log_path = log_path or run_dir / "frames.log"
-    protocol = SsmpProtocol(cfg.frames, cfg.drives.node_ids)
+    protocol = protocol_for(cfg)
     driver = make_driver(cfg, _NoBus(), protocol)
     rows = _read_rows(run_dir / "timeseries.csv")
     dt = 1.0 / cfg.controller.rate_hz
@@ -102,9 +108,10 @@ def export_mcap(run_dir: Path, out: Path, log_path: Path | None = None) -> dict[
                 msg.is_error_frame, msg.dlc, data[:8],
             )  # fmt: skip
             o.write("/can/rx" if msg.is_rx else "/can/tx", frame, ns)
-            setpoint = driver.setpoint(msg)
-            if setpoint is not None:
-                torques[setpoint[0]] = setpoint[1]
+            setpoints = driver.setpoints(msg)
+            for wheel, tau in setpoints:
+                torques[wheel] = tau
+            if setpoints:
                 continue
             if driver.handle(msg, msg.timestamp):
                 continue

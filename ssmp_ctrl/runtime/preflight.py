@@ -20,7 +20,7 @@ import can
 from drivers.base import NodeReport, PeriodMeter, Probe
 from ssmp_ctrl.params import Config
 from ssmp_ctrl.protocol.busload import frame_bits
-from ssmp_ctrl.protocol.frames import FrameError, LocPose, SsmpProtocol
+from ssmp_ctrl.protocol.frames import FrameError, LocPose, SsmpProtocol, protocol_for
 from ssmp_ctrl.runtime.idplan import collisions, id_map
 
 ASK_TIMEOUT_S = 1.0  # answers to the probe's requests
@@ -178,7 +178,7 @@ class _Tap:
 
 def preflight(cfg: Config, bus: can.BusABC, listen_s: float = 1.0) -> CheckReport:
     """Listen `listen_s` (and at least until the drives answered or gave up)."""
-    protocol = SsmpProtocol(cfg.frames, cfg.drives.node_ids)
+    protocol = protocol_for(cfg)
     clashes = collisions(cfg)
     probe = make_probe(cfg, protocol)
     listener = _Listener(cfg, protocol, probe)

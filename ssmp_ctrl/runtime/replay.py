@@ -21,7 +21,7 @@ from ssmp_ctrl.core.record import TimeSeries
 from ssmp_ctrl.core.trajectory import TrajectoryError, make_trajectory
 from ssmp_ctrl.errors import InputError
 from ssmp_ctrl.params import Config, config_from_dict
-from ssmp_ctrl.protocol.frames import ControllerState, Heartbeat, SsmpProtocol, Sync
+from ssmp_ctrl.protocol.frames import ControllerState, Heartbeat, SsmpProtocol, Sync, protocol_for
 from ssmp_ctrl.runtime.cycle import ControlCycle
 from ssmp_ctrl.runtime.loop import REVALIDATED_LOC_DROPPED
 from ssmp_ctrl.runtime.session import RunSpec, make_driver
@@ -74,9 +74,9 @@ def play(path: Path, bus: can.BusABC, speed: float = 1.0) -> int:
 
 def enabling_frames(path: Path, cfg: Config) -> int:
     """How many frames of the log enable a drive (the driver's enabled set-points)."""
-    protocol = SsmpProtocol(cfg.frames, cfg.drives.node_ids)
+    protocol = protocol_for(cfg)
     driver = make_driver(cfg, _NoBus(), protocol)
-    return sum(driver.setpoint(msg) is not None for msg in read_log(path))
+    return sum(bool(driver.setpoints(msg)) for msg in read_log(path))
 
 
 def stop_drives(cfg: Config, bus: can.BusABC) -> bool:
@@ -84,7 +84,7 @@ def stop_drives(cfg: Config, bus: can.BusABC) -> bool:
     retried on send errors for `drives.stop_retry_s`; True once all got out."""
     from ssmp_ctrl.runtime.loop import STOP_CYCLES
 
-    protocol = SsmpProtocol(cfg.frames, cfg.drives.node_ids)
+    protocol = protocol_for(cfg)
     driver = make_driver(cfg, _Tolerant(bus), protocol)
     sender: _Tolerant = driver.bus  # type: ignore[assignment]
     period = 1.0 / cfg.controller.rate_hz
@@ -173,7 +173,7 @@ def check(path: Path, cfg: Config, spec: RunSpec, summary: dict | None = None) -
         if e.get("kind") == "revalidated" and e.get("reason") == REVALIDATED_LOC_DROPPED
     }
     overruns = ((summary or {}).get("loop") or {}).get("overruns")
-    protocol = SsmpProtocol(cfg.frames, cfg.drives.node_ids)
+    protocol = protocol_for(cfg)
     driver = make_driver(cfg, _NoBus(), protocol)
     stop_frames = _disable_frames(cfg, protocol)
     stop_ids = set(stop_frames)
@@ -215,7 +215,7 @@ def check(path: Path, cfg: Config, spec: RunSpec, summary: dict | None = None) -
     for msg in read_log(path):
         # The controller's own frames are told by their IDs, not by the direction flag:
         # a `candump -L` recording marks every frame as received.
-        setpoint = driver.setpoint(msg)
+        setpoints = driver.setpoints(msg)
         if phase == STOPPED and msg.arbitration_id in stop_ids:
             if bytes(msg.data) in stop_frames[msg.arbitration_id]:
                 stop_seen.add(msg.arbitration_id)
@@ -224,13 +224,13 @@ def check(path: Path, cfg: Config, spec: RunSpec, summary: dict | None = None) -
                     f"after cycle {k}: 0x{msg.arbitration_id:03X}#{bytes(msg.data).hex()} "
                     "after the stop is not a disable frame"
                 )
-        if setpoint is not None:
-            wheel, tau = setpoint
+        for wheel, tau in setpoints:
             if phase == STOPPED:
                 problem(f"after cycle {k}: wheel {wheel + 1} enabled after the stop")
             elif phase != RUNNING and tau != 0.0:
                 problem(f"after cycle {k}: wheel {wheel + 1} torque {tau:g} N·m before RUNNING")
             logged[wheel] = tau
+        if setpoints:
             continue
         try:
             frame = protocol.decode(msg)

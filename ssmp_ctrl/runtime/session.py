@@ -13,12 +13,12 @@ from pathlib import Path
 import can
 
 from drivers.base import MotorDriver, Sender
-from drivers.generic import GenericDriver
+from drivers.generic import GenericDriver, MultiWheelDriver
 from ssmp_ctrl.core.trajectory import Trajectory
 from ssmp_ctrl.errors import ConfigError, SsmpError
 from ssmp_ctrl.output import write_json
 from ssmp_ctrl.params import DRIVERS, Config
-from ssmp_ctrl.protocol.frames import ControllerState, SsmpProtocol, StopReason
+from ssmp_ctrl.protocol.frames import ControllerState, SsmpProtocol, StopReason, protocol_for
 from ssmp_ctrl.runtime.cycle import ControlCycle, Inject
 from ssmp_ctrl.runtime.framelog import FrameLog
 from ssmp_ctrl.runtime.idplan import check_id_plan
@@ -77,6 +77,10 @@ def make_driver(cfg: Config, bus: Sender, protocol: SsmpProtocol) -> MotorDriver
 
         return OdriveDriver(cfg, bus, reserved)
     assert kind == "generic"  # DRIVERS checked above
+    if protocol.frame_set != "classic":
+        return MultiWheelDriver(
+            bus, protocol, cfg.drives.encoder_counts_per_rev, cfg.safety.max_wheel_speed_rad_s
+        )
     return GenericDriver(
         bus, protocol, cfg.drives.encoder_counts_per_rev, cfg.safety.max_wheel_speed_rad_s
     )
@@ -116,7 +120,7 @@ def run_controller(
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputError(f"{out}: cannot create the output directory: {_why(exc)}") from None
-    protocol = SsmpProtocol(cfg.frames, cfg.drives.node_ids)
+    protocol = protocol_for(cfg)
     log = FrameLog(log_path or out / "frames.log", log_channel)
     series = StreamedSeries(out / "timeseries.csv", cfg.platform, 1.0 / cfg.controller.rate_hz)
     try:

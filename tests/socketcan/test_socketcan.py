@@ -37,7 +37,7 @@ import pytest
 from drivers.generic import GenericDriver
 from hil_sim import node
 from ssmp_ctrl import cli
-from ssmp_ctrl.params import load_config
+from ssmp_ctrl.params import config_from_dict, load_config
 from ssmp_ctrl.protocol.frames import ControllerState, Heartbeat, SsmpProtocol, TorqueCommand
 from ssmp_ctrl.reports import figures
 
@@ -495,3 +495,46 @@ def test_real_drives_short_run(tmp_path: Path) -> None:
     s = json.loads((out / "summary.json").read_text())
     assert rc == 0 and s["final_state"] == "STOPPED", s["stop_message"]
     _assert_shutdown_last(list(can.LogReader(str(out / "frames.log"))), _protocol())
+
+
+# --- the packed and fd frame sets (issue 14) -------------------------------------------------
+def _mtu() -> int:
+    try:
+        return int(Path(f"/sys/class/net/{CHANNEL}/mtu").read_text())
+    except (OSError, ValueError):
+        return 0
+
+
+@sil_plant
+@can_utils
+@pytest.mark.parametrize("frame_set", ["packed", "fd"])
+def test_lockstep_sil_frame_set(frame_set: str, tmp_path: Path) -> None:
+    """`ssmp sil --frame-set packed` (classic frames) and `--frame-set fd --fd` (CAN FD
+    with BRS: vcan0 needs MTU 72, as tools/vm/guest.sh sets it) in lockstep over CHANNEL,
+    the plant a child process; candump records the same command frames ssmp logged."""
+    if frame_set == "fd" and _mtu() < 72:
+        pytest.skip(f"{CHANNEL} has MTU {_mtu()}: CAN FD needs 72 (ip link set {CHANNEL} mtu 72)")
+    from ssmp_ctrl.protocol.frames import TorqueCommands, protocol_for
+
+    out = tmp_path / "run"
+    fd = ["--fd"] if frame_set == "fd" else []
+    with Candump(tmp_path / "candump.log") as dump, _sil_for_emulation():
+        rc, printed = _ssmp(
+            "sil", "--bus", CHANNEL, *fd, "--frame-set", frame_set, "--lockstep",
+            "--duration", "1", "--out", str(out),
+        )  # fmt: skip
+    s = json.loads((out / "summary.json").read_text())
+    assert rc == 0, printed
+    assert (s["final_state"], s["stop_reason"]) == ("STOPPED", "NONE"), s["stop_message"]
+    assert s["loop"]["cycles"] >= 500 and s["loop"]["frames_rejected"] == 0
+    p = protocol_for(config_from_dict({"drives": {"frame_set": frame_set}}))
+    seen = dump.frames()
+    cmds = [m for m in seen if m.arbitration_id == p.torque[0].frame_id]
+    assert len(cmds) >= 500 and all(m.is_fd is (frame_set == "fd") for m in cmds)
+    assert all(len(m.data) == p.torque[0].length for m in cmds)
+    logged = [_key(m) for m in can.LogReader(str(out / "frames.log"))]
+    assert [_key(m) for m in cmds] == [k for k in logged if k[0] == p.torque[0].frame_id]
+    last = p.decode(cmds[-1])
+    assert isinstance(last, TorqueCommands)
+    assert all(not c.enable and c.torque_Nm == 0.0 for c in last.commands)  # the stop
+    assert _heartbeat_states(seen, p) == ["ENABLING", "RUNNING", "STOPPING", "STOPPED"]

@@ -39,7 +39,8 @@ ip link set lo up
 # Under TCG a reader can fall far behind: 8 MiB socket buffers keep frames from being dropped.
 echo 8388608 >/proc/sys/net/core/rmem_default
 echo 8388608 >/proc/sys/net/core/rmem_max
-if ! { ip link add dev vcan0 type vcan && ip link set up vcan0; }; then
+# MTU 72: vcan0 carries CAN FD frames too (the fd frame set, tests/socketcan)
+if ! { ip link add dev vcan0 type vcan && ip link set vcan0 mtu 72 && ip link set up vcan0; }; then
     echo "ssmp-vm: cannot create vcan0"
     finish 97
 fi
