@@ -20,7 +20,7 @@ from hil_sim.node import start_plant_thread
 from ssmp_ctrl.core.trajectory import make_trajectory
 from ssmp_ctrl.params import Config
 from ssmp_ctrl.protocol.frames import SsmpProtocol
-from ssmp_ctrl.runtime.bus import filters_in_interface, id_filters
+from ssmp_ctrl.runtime.bus import UDP_GROUP, filters_in_interface, id_filters
 from ssmp_ctrl.runtime.loop import ControlLoop
 from ssmp_ctrl.runtime.session import run_controller
 from tests.can_helpers import free_udp_port, spec_for, udp_bus, virtual_channel
@@ -38,16 +38,19 @@ def _foreign(port: int, stop: threading.Event) -> None:
         bus.shutdown()
 
 
-def _run(tmp_path, monkeypatch, driver: str, filter_ids: bool):
+def _run(tmp_path, monkeypatch, driver: str, filter_ids: bool, frame_set: str = "classic"):
     cfg = Config()
+    fd = frame_set == "fd"
     cfg = dataclasses.replace(
         cfg,
-        drives=dataclasses.replace(cfg.drives, driver=driver),
-        bus=dataclasses.replace(cfg.bus, filter_ids=filter_ids),
+        drives=dataclasses.replace(cfg.drives, driver=driver, frame_set=frame_set),
+        bus=dataclasses.replace(cfg.bus, filter_ids=filter_ids, fd=fd),
     )
     spec = spec_for(0.5)
     port = free_udp_port()
-    raw, plant_bus = udp_bus(port), udp_bus(port)
+    raw, plant_bus = (
+        can.Bus(interface="udp_multicast", channel=UDP_GROUP, port=port, fd=fd) for _ in range(2)
+    )
     received: list[can.Message] = []
     rx = ControlLoop._rx
 
@@ -78,11 +81,15 @@ def _sent_ids(cfg_driver: str, tmp_path) -> set[int]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("driver", ["generic", "cia402", "odrive"])
+@pytest.mark.parametrize(
+    ("driver", "frame_set"),
+    [("generic", "classic"), ("cia402", "classic"), ("odrive", "classic"),
+     ("generic", "packed"), ("generic", "fd")],
+)  # fmt: skip
 def test_a_foreign_frame_and_an_echo_do_not_reach_the_loop(
-    tmp_path, monkeypatch, driver: str
+    tmp_path, monkeypatch, driver: str, frame_set: str
 ) -> None:
-    received, summary = _run(tmp_path, monkeypatch, driver, filter_ids=True)
+    received, summary = _run(tmp_path, monkeypatch, driver, True, frame_set)
     assert summary["final_state"] == "STOPPED", summary["stop_message"]
     assert summary["loop"]["id_filters"] > 0
     sent = _sent_ids(driver, tmp_path)

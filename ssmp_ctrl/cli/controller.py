@@ -8,7 +8,7 @@ import dataclasses
 
 from ssmp_ctrl.cli.options import ensure_out_dir, initial_pose, print_summary
 from ssmp_ctrl.params import Config
-from ssmp_ctrl.runtime.bus import bus_channel, open_bus, resolve
+from ssmp_ctrl.runtime.bus import bus_channel, check_fd, open_bus, resolve
 from ssmp_ctrl.runtime.session import RunSpec
 
 
@@ -156,6 +156,7 @@ def controller_run(
         cfg = dataclasses.replace(
             cfg, bus=dataclasses.replace(cfg.bus, filter_ids=bus_cfg.filter_ids)
         )
+    check_fd(cfg.drives.frame_set, bus_cfg)
     if args.log is not None:
         check_log_path(args.log)
     if getattr(args, "mcap", None) is not None:  # before the run, not after it
