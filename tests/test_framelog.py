@@ -6,6 +6,7 @@ that a SIGKILL leaves readable up to its last flush."""
 
 from __future__ import annotations
 
+import copy
 import itertools
 import json
 import os
@@ -230,3 +231,52 @@ def test_a_killed_run_leaves_its_log_readable_up_to_the_last_flush(tmp_path) -> 
     assert len(frames) == text.count("\n") > 100
     newest = max(m.timestamp for m in frames)
     assert killed_at - newest <= 0.1, f"newest frame on disk {killed_at - newest:.3f} s old"
+
+
+def test_candump_lines_are_python_cans_own(tmp_path) -> None:
+    """`.log` lines are formatted by FrameLog itself (a third of the writer's cost): the
+    same text as python-can's CanutilsLogWriter gives for the same frames, in order,
+    classic and FD (with and without BRS), 11- and 29-bit, received and sent, remote and
+    error frames, and a frame stamped before the first."""
+    rx = [
+        can.Message(timestamp=10.5, arbitration_id=0x181, data=b"\x01\xab", is_extended_id=False),
+        can.Message(timestamp=10.25, arbitration_id=0x1ABCDEF0, data=b"", is_extended_id=True),
+        can.Message(timestamp=10.75, arbitration_id=0x182, is_extended_id=False,
+                    is_remote_frame=True, dlc=2),
+        can.Message(timestamp=10.8, is_error_frame=True),
+        can.Message(timestamp=10.9, arbitration_id=0x190, data=bytes(range(12)), is_fd=True,
+                    bitrate_switch=True, is_extended_id=False),
+        can.Message(timestamp=10.95, arbitration_id=0x191, data=bytes(16), is_fd=True,
+                    is_extended_id=False, error_state_indicator=True),
+    ]  # fmt: skip
+    tx = [
+        (can.Message(arbitration_id=0x101, data=b"\x00\x10", is_extended_id=False), 10.6),
+        (can.Message(arbitration_id=0x120, data=bytes(range(12)), is_fd=True,
+                     bitrate_switch=False, is_extended_id=False), 10.7),
+    ]  # fmt: skip
+    log = FrameLog(tmp_path / "ours.log", "vcan3")
+    for m in rx:
+        log.rx(copy.copy(m))
+    for m, t in tx:
+        log.tx(m, t)
+    log.write_cycle()
+    log.rx(can.Message(timestamp=9.0, arbitration_id=0x183, data=b"\x02", is_extended_id=False))
+    log.close()
+    # python-can's writer on the same frames in the same (time) order
+    theirs = tmp_path / "theirs.log"
+    writer = can.CanutilsLogWriter(str(theirs), channel="vcan3")
+    expect = [copy.copy(m) for m in rx]
+    for m, t in tx:
+        c = copy.copy(m)
+        c.timestamp, c.is_rx = t, False
+        expect.append(c)
+    expect.sort(key=lambda m: m.timestamp)
+    expect.append(
+        can.Message(timestamp=9.0, arbitration_id=0x183, data=b"\x02", is_extended_id=False)
+    )
+    for m in expect:
+        m.channel = "vcan3"
+        writer.on_message_received(m)
+    writer.stop()
+    assert (tmp_path / "ours.log").read_text() == theirs.read_text()
+    assert log.clamped == 1  # the frame at 9.0, before the first one (10.25)

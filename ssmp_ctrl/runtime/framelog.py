@@ -83,6 +83,10 @@ class FrameLog:
         self._scratch = can.Message(is_rx=False, channel=self.channel)  # formats the snapshots
         self._unflushed_since: float | None = None  # monotonic time of the oldest unflushed
         self._closed = False
+        # `.log`: formatted by `_write_candump` (the channel as CanutilsLogWriter names it)
+        self._candump = path.suffix.lower() == ".log"
+        ch = self.channel if self.channel is not None else "vcan0"
+        self._candump_channel = f"can{ch}" if ch.isdigit() else ch
         self._first_s: float | None = None  # timestamp of the first frame written
         self.clamped = 0  # frames stamped before the first one, written at its time
         self.flushes = 0
@@ -113,6 +117,9 @@ class FrameLog:
                 if self._first_s is None:
                     self._first_s = _stamp(pending[0])
                 first = self._first_s
+                if self._candump:
+                    self._write_candump(pending, first)
+                    pending = ()
                 for item in pending:
                     if isinstance(item, tuple):
                         m = scratch
@@ -138,7 +145,43 @@ class FrameLog:
             self.error = f"{self.path}: cannot write the frame log: {_why(exc)}"
             raise FrameLogError(self.error) from None
         finally:
-            pending.clear()
+            self._pending.clear()
+
+    def _write_candump(self, pending: list, first: float) -> None:
+        """`.log`: the lines python-can's CanutilsLogWriter writes (``(t) channel
+        ID#DATA R|T``, FD as ``ID##<flags>DATA``, a time before the first frame's at the
+        first frame's), formatted here in one pass and written at once: a third of the
+        writer's cost per frame. Error and remote frames go through the writer itself."""
+        writer, out, channel = self._writer, [], self._candump_channel
+        if writer.last_timestamp is None:  # the writer's first-frame time, as it sets it
+            writer.last_timestamp = first or 0.0
+        first = writer.last_timestamp
+        for item in pending:
+            if isinstance(item, tuple):
+                ts, aid, data, ext, fd, brs = item
+                eol = " T\n"
+            else:
+                item.is_rx = True
+                item.channel = self.channel
+                if item.is_error_frame or item.is_remote_frame or item.error_state_indicator:
+                    if out:
+                        self._file.write("".join(out))
+                        out.clear()
+                    if item.timestamp < first:
+                        self.clamped += 1
+                    writer.on_message_received(item)
+                    continue
+                ts, aid, data = item.timestamp, item.arbitration_id, item.data
+                ext, fd, brs, eol = item.is_extended_id, item.is_fd, item.bitrate_switch, " R\n"
+            if ts < first:
+                ts = first
+                self.clamped += 1
+            head = f"{aid:08X}#" if ext else f"{aid:03X}#"
+            if fd:
+                head += "#1" if brs else "#0"
+            out.append(f"({ts:f}) {channel} {head}{data.hex().upper()}{eol}")
+        if out:
+            self._file.write("".join(out))
 
     def flush(self) -> None:
         """Hand everything written so far to the OS."""
