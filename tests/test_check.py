@@ -144,3 +144,19 @@ def test_another_controller_on_the_bus_is_not_ready(capsys) -> None:
             other.shutdown()
     assert rc == 1
     assert "another controller is driving this bus (" in out and "SSMP_CtrlHeartbeat" in out
+
+
+def test_another_cia402_controller_heartbeat_is_not_ready(capsys) -> None:
+    """A CANopen master already on the bus: its heartbeat at 0x700 + master_node_id."""
+    with Plant("cia402") as plant:
+        other = can.Bus(interface="virtual", channel=plant.channel)
+        beat = can.Message(arbitration_id=0x77F, data=[0x05], is_extended_id=False)
+        task = other.send_periodic(beat, 0.01)
+        try:
+            rc, out = _check(capsys, plant.channel, "cia402")
+        finally:
+            task.stop()
+            other.shutdown()
+    assert rc == 1
+    assert "another controller is driving this bus (" in out
+    assert "CANopen controller heartbeat" in out

@@ -137,3 +137,65 @@ def test_frames_driver_shows_a_collision_and_exits_2(tmp_path: Path, capsys) -> 
     assert main(["frames", "--config", str(cfg), "--driver", "cia402"]) == 2
     out = capsys.readouterr().out
     assert "SSMP_LocVelocity **COLLIDES** with CANopen node 1 RPDO1" in out
+
+
+def cia402_cfg(frames: dict | None = None, master: int = 127, nodes=(1, 2, 3, 4)):
+    return config_from_dict(
+        {
+            "drives": {
+                "driver": "cia402",
+                "node_ids": list(nodes),
+                "cia402": {"master_node_id": master},
+            },
+            "frames": frames or {},
+        }
+    )
+
+
+def test_the_cia402_controller_heartbeat_is_in_the_id_map() -> None:
+    entries = {e.frame_id: e for e in id_map(cia402_cfg())}
+    hb = entries[0x77F]
+    assert (hb.owner, hb.name, hb.collides_with) == ("ssmp", "CANopen controller heartbeat", None)
+    assert hb.setting == "drives.cia402.master_node_id = 127"
+    assert 0x77F not in {e.frame_id for e in id_map(cfg_of("generic"))}  # cia402 only
+    assert 0x705 in {e.frame_id for e in id_map(cia402_cfg(master=5, nodes=(1, 2, 3, 4)))}
+
+
+@pytest.mark.parametrize(
+    ("frames", "master", "names"),
+    [
+        ({"heartbeat": 0x77F}, 127,
+         ("SSMP_CtrlHeartbeat (0x77F, frames.heartbeat)",
+          "CANopen controller heartbeat (0x77F, drives.cia402.master_node_id = 127)")),
+        ({"estop": 0x710}, 0x10,
+         ("SSMP_EStop (0x710, frames.estop)",
+          "CANopen controller heartbeat (0x710, drives.cia402.master_node_id = 16)")),
+        ({}, 3,
+         ("CANopen controller heartbeat (0x703, drives.cia402.master_node_id = 3)",
+          "CANopen node 3 heartbeat (NMT error control) (0x703) of drives.driver = cia402")),
+    ],
+)  # fmt: skip
+def test_a_frame_on_the_cia402_controller_heartbeat_is_refused_naming_both(
+    frames, master, names
+) -> None:
+    cfg = cia402_cfg(frames, master)
+    assert len(collisions(cfg)) == 1
+    with pytest.raises(ConfigError) as exc:
+        check_id_plan(cfg)
+    for name in names:
+        assert name in str(exc.value)
+
+
+def test_the_controller_heartbeat_id_is_free_for_the_other_drivers() -> None:
+    for driver in ("generic", "odrive"):
+        assert collisions(cfg_of(driver, {"heartbeat": 0x77F})) == []
+
+
+def test_run_refuses_a_frame_on_the_controller_heartbeat(tmp_path: Path, capsys) -> None:
+    cfg = _write(tmp_path, '[drives]\ndriver = "cia402"\n[frames]\nloc_velocity = 0x77F\n')
+    argv = ["run", "--config", str(cfg), "--bus", "virtual", "--i-have-estop"]
+    assert main([*argv, "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "SSMP_LocVelocity (0x77F, frames.loc_velocity)" in err
+    assert "CANopen controller heartbeat (0x77F, drives.cia402.master_node_id = 127)" in err
+    assert not (tmp_path / "out" / "frames.log").exists()

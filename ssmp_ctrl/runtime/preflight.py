@@ -21,7 +21,7 @@ from drivers.base import NodeReport, PeriodMeter, Probe
 from ssmp_ctrl.params import Config
 from ssmp_ctrl.protocol.busload import frame_bits
 from ssmp_ctrl.protocol.frames import FrameError, LocPose, SsmpProtocol, protocol_for
-from ssmp_ctrl.runtime.idplan import collisions, id_map
+from ssmp_ctrl.runtime.idplan import CANOPEN_HEARTBEAT, collisions, id_map
 
 ASK_TIMEOUT_S = 1.0  # answers to the probe's requests
 
@@ -135,7 +135,8 @@ class _Listener(can.Listener):
         if cfg.drives.driver == "generic":
             controller |= {c.frame_id: c.message.name for c in protocol.torque}
         elif cfg.drives.driver == "cia402":
-            controller |= {0x000: "CANopen NMT", 0x080: "CANopen SYNC"}
+            hb = 0x700 + cfg.drives.cia402.master_node_id  # the ID plan's controller heartbeat
+            controller |= {0x000: "CANopen NMT", 0x080: "CANopen SYNC", hb: CANOPEN_HEARTBEAT}
         self.controller = controller
         self.sent: set[tuple[int, bytes]] = set()  # our requests, so their echoes are not counted
 
