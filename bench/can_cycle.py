@@ -82,7 +82,7 @@ class CycleRig:
         self.phases: list[np.ndarray] = []
         self.slack: list[np.ndarray] = []  # ns after the compute end: frame log, young GC
         self.plant_frames: list[np.ndarray] = []
-        self.watchdog_faults = self.overruns = 0
+        self.watchdog_faults = self.overruns = self.held = 0
         loop = self.loop
         loop.begin()
         while loop.state != ControllerState.RUNNING:
@@ -120,6 +120,8 @@ class CycleRig:
                 if stop.reason == StopReason.NON_FINITE:
                     raise RuntimeError(f"{self.kind}: {stop.message}")
                 self.watchdog_faults += record
+            elif not stamps:  # held at zero torque after a stall (a late paced cycle)
+                self.held += record
             else:
                 t0, t1, t2, t3, t4, t5 = stamps
                 phases.append((t1 - t0, t2 - t1, t3 - t2, t4 - t3))
@@ -163,6 +165,7 @@ def _cycle_rows(label: str, rig: CycleRig, target: bool) -> list[Row]:
     checks = "" if short == 0 else f"; {short} cycles found < 6 plant frames"
     checks += "" if rig.watchdog_faults == 0 else f"; {rig.watchdog_faults} watchdog faults"
     checks += f"; {rig.overruns} overruns" if rig.paced else ""
+    checks += f"; {rig.held} cycles held after a stall" if rig.held else ""
     how = "paced by the loop's own deadlines" if rig.paced else "back to back"
     note = f"{len(total)} cycles {how}, interleaved; 6 frames in + 5 out{checks}"
     if target:

@@ -25,7 +25,42 @@ def path_polyline(trajectory: Trajectory, s_end: float) -> np.ndarray:
 
 
 def distance_to_polyline(x: np.ndarray, y: np.ndarray, path: np.ndarray) -> np.ndarray:
-    """Distance (m) from each (x, y) to the nearest segment of `path`."""
+    """Distance (m) from each (x, y) to the nearest segment of `path`.
+
+    Exact, without measuring every segment: with d_v the distance to the nearest vertex
+    (a k-d tree) and L the longest segment, the nearest segment has an end within
+    d_v + L/2 of the point (its closest point is at most d_v away and at most L/2 from
+    one of its ends), so only the segments at the vertices in that ball are measured,
+    with the same arithmetic as `distance_to_polyline_all` (bit for bit the same)."""
+    from scipy.spatial import cKDTree  # only here: offline summaries
+
+    p = np.stack([np.asarray(x, float), np.asarray(y, float)], axis=1)
+    if len(path) < 2 or len(p) == 0:
+        return distance_to_polyline_all(x, y, path)
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    ab2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300)
+    half = 0.5 * float(np.sqrt(ab2.max())) * (1 + 1e-9) + 1e-12
+    tree = cKDTree(path)
+    d_v, _ = tree.query(p)
+    balls = tree.query_ball_point(p, d_v + half)
+    counts = np.fromiter((len(v) for v in balls), int, len(balls))
+    point = np.repeat(np.arange(len(p)), 2 * counts)
+    vertex = np.concatenate([np.asarray(v, int) for v in balls])
+    seg = np.stack([vertex - 1, vertex], axis=1).ravel()  # both segments at each vertex
+    keep = (seg >= 0) & (seg < len(a))
+    point, seg = point[keep], seg[keep]
+    q = p[point]
+    u = np.clip(np.einsum("ij,ij->i", q - a[seg], ab[seg]) / ab2[seg], 0.0, 1.0)
+    nearest = a[seg] + u[:, None] * ab[seg]
+    d = np.sqrt(((q - nearest) ** 2).sum(-1))
+    out = np.full(len(p), np.inf)
+    np.minimum.at(out, point, d)
+    return out
+
+
+def distance_to_polyline_all(x: np.ndarray, y: np.ndarray, path: np.ndarray) -> np.ndarray:
+    """`distance_to_polyline` by measuring every segment (the reference; O(points·segments))."""
     a, b = path[:-1], path[1:]
     ab = b - a
     ab2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300)
