@@ -12,14 +12,16 @@ from tests.can_helpers import virtual_channel
 
 
 def test_a_generation_2_collection_is_seen_and_automatic_collection_comes_back() -> None:
-    was = gc.isenabled()
+    was, hooks = gc.isenabled(), list(gc.callbacks)
     g = GcDiscipline()
     g.start()
     try:
         assert not gc.isenabled() and gc.get_freeze_count() > 0
+        # no hook: a signal handled inside one raises into the collector, which drops it
+        assert gc.callbacks == hooks
         junk = [[i] for i in range(3 * gc.get_threshold()[0])]
         g.slack()  # generation 0 was due
-        assert g.pauses >= 1 and g.gen2 == 0
+        assert g.pauses >= 1 and g.timed == 1 and g.gen2 == 0
         gc.collect(2)  # someone else's full collection is counted
         assert g.gen2 == 1
         del junk
@@ -27,6 +29,8 @@ def test_a_generation_2_collection_is_seen_and_automatic_collection_comes_back()
         g.stop()
     assert gc.isenabled() == was and gc.get_freeze_count() == 0
     assert g.as_dict()["gen2_collections"] == 1 and g.as_dict()["max_pause_us"] > 0
+    gc.collect(2)  # after the loop: not counted
+    assert g.gen2 == 1 and g.as_dict()["pauses"] >= 2
 
 
 def test_a_sil_run_collects_only_young_generations(tmp_path) -> None:

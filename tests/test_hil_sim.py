@@ -545,7 +545,9 @@ def test_a_plant_in_a_process_of_its_own_keeps_the_gc_discipline(plant_bus: can.
     stop, seen = threading.Event(), []
 
     def watch() -> None:  # what the collector does while the node serves
-        time.sleep(0.2)
+        give_up = time.monotonic() + WAIT_S
+        while node.stats.steps < 50 and time.monotonic() < give_up:
+            time.sleep(0.01)
         seen.append(gc.isenabled())
         stop.set()
 
