@@ -409,3 +409,16 @@ def test_lockstep_over_udp_is_the_virtual_run(one_khz, frame_set: str) -> None:
     assert np.array_equal(_series(udp), _series(virtual))
     assert read_summary(udp)["loop"]["frames_rejected"] == 0
     assert "plant: " in one_khz["stdout"][frame_set]
+
+
+def test_a_run_without_drives_names_their_sides(tmp_path: Path) -> None:
+    """packed and fd have no node per wheel: the stop message names each wheel's drive."""
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text('i_have_estop = true\n[drives]\nenable_timeout_s = 0.1\nframe_set = "packed"\n')
+    out = tmp_path / "out"
+    argv = ["run", "--config", str(cfg), "--bus", "virtual", "--channel", f"x-{uuid.uuid4().hex}"]
+    assert main([*argv, "--duration", "1", "--out", str(out)]) == 1
+    s = read_summary(out)
+    assert (s["final_state"], s["stop_reason"]) == ("FAULT", "DRIVE_FAULT")
+    for w, side in ((1, "left"), (2, "left"), (3, "right"), (4, "right")):
+        assert f"wheel {w} ({side} drive) no feedback" in s["stop_message"]

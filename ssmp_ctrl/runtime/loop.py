@@ -634,7 +634,10 @@ class ControlLoop:
         return None
 
     def _wheel(self, i: int) -> str:
-        return f"wheel {i + 1} (node {self.cfg.drives.node_ids[i]})"
+        d = self.cfg.drives
+        if d.driver == "generic" and d.frame_set != "classic":  # a dual-axis drive per side
+            return f"wheel {i + 1} ({'left' if i < 2 else 'right'} drive)"
+        return f"wheel {i + 1} (node {d.node_ids[i]})"
 
     def _wheel_report(self) -> str:
         parts = []
