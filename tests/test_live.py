@@ -418,3 +418,100 @@ def test_bad_reference_and_path_files_are_one_line_errors(tmp_path):
     ):
         r = subprocess.run(ssmp_argv(*argv), env=ssmp_env(), capture_output=True, text=True)
         assert r.returncode == 2 and why in r.stderr and len(r.stderr.splitlines()) == 1, r
+
+
+# --- anchored to the robot, as --trajectory runs are (`--anchor robot`) ------------------
+ROBOT = (1.0, -0.8, 0.5)  # where the robot stands, not where the stream starts
+
+
+def _in_world(pose, x, y, phi):
+    """A stream-frame pose moved by the transform of the stream's start (0, 0, 0) to `pose`."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return (pose[0] + c * x - s * y, pose[1] + s * x + c * y, phi + pose[2])
+
+
+def test_an_anchored_stream_is_moved_by_its_first_pose_to_the_robots():
+    """The transform is fixed when anchored: updates later (which change the live
+    trajectory at t = 0 too) are moved by the same rigid motion."""
+    from ssmp_ctrl.core.trajectory import anchored
+
+    traj = LiveTrajectory((0.0, 0.0, 0.0))
+    moved = anchored(traj, ROBOT)
+    d = moved.at(0.0)
+    assert (d.x, d.y, d.phi) == pytest.approx(ROBOT)
+    traj.apply(straight(), 1.0)
+    for t in (0.0, 1.0, 2.0, 6.0):
+        s, w = traj.at(t), moved.at(t)
+        assert (w.x, w.y, w.phi) == pytest.approx(_in_world(ROBOT, s.x, s.y, s.phi), abs=1e-12)
+        assert (w.v, w.omega, w.v_dot, w.omega_dot) == (s.v, s.omega, s.v_dot, s.omega_dot)
+    assert traj.at(0.0) != traj.at(6.0)  # the path (blended from t = 1) moved the stream
+
+
+@pytest.mark.slow
+def test_lockstep_run_with_a_reference_starts_from_the_robot_and_follows_the_moved_path(
+    tmp_path,
+):
+    """As `ssmp run --reference` (no start pose of its own, --anchor robot): the plant
+    stands at ROBOT; the stream's straight path along its x axis from its origin is
+    followed from the robot along the robot's heading, and replay recomputes it exactly."""
+    cfg = dataclasses.replace(Config(), reference=LiveReference(path_timeout_s=30.0))
+    spec = RunSpec("live", None, 8.0, None, True, anchor="robot", reference="scripted")
+    traj = live_trajectory(cfg, (0.0, 0.0, 0.0))
+    feed = LiveFeed(ScriptedSource([(0.5, straight(speed=0.3))]), traj)
+    channel = virtual_channel()
+    bus = can.Bus(interface="virtual", channel=channel)
+    plant_bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        plant = PlantThread(PlantNode(plant_bus, cfg, ROBOT, True), idle_timeout_s=None)
+        plant.start()
+        try:
+            result, summary = run_controller(cfg, bus, traj, spec, tmp_path, feed=feed)
+        finally:
+            plant.stop(5.0)
+    finally:
+        bus.shutdown()
+        plant_bus.shutdown()
+    assert result.state.name == "STOPPED", result.message
+    assert summary["start_pose"] == pytest.approx(list(ROBOT), abs=1e-3)
+    assert summary["anchor"] == "robot" and summary["reference"]["paths"] == 1
+    import csv
+
+    with (tmp_path / "timeseries.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    first, last = rows[0], rows[-1]
+    desired0 = [float(first[k]) for k in ("x_d_m", "y_d_m", "phi_d_rad")]
+    assert desired0 == pytest.approx(list(ROBOT), abs=1e-3)  # no jump at the start
+    s = traj.at(float(last["t_s"]))  # the stream's own frame
+    expected = _in_world(summary["start_pose"], s.x, s.y, s.phi)
+    got = [float(last[k]) for k in ("x_d_m", "y_d_m", "phi_d_rad")]
+    assert got == pytest.approx(list(expected), abs=1e-9)
+    assert s.x > 1.5  # it went somewhere: along the robot's heading, not the world's x
+    along = math.hypot(got[0] - ROBOT[0], got[1] - ROBOT[1])
+    assert math.atan2(got[1] - ROBOT[1], got[0] - ROBOT[0]) == pytest.approx(ROBOT[2], abs=1e-3)
+    assert along == pytest.approx(s.x, abs=1e-3)
+    assert summary["max_position_error_m"] < 0.1  # from zero error, tracked
+    cfg2, spec2 = load_run_info(tmp_path / "run.json")
+    assert spec2.initial_pose is None and spec2.anchor == "robot"
+    res = check(tmp_path / "frames.log", cfg2, spec2)
+    assert res.exact, (res.cycles, res.max_diff_Nm)
+
+
+@pytest.mark.parametrize(("robot", "initial"), [(True, None), (False, (0.0, 0.0, 0.0))])
+def test_run_with_a_reference_starts_from_the_robot_and_sil_from_the_origin(robot, initial):
+    """`ssmp run --reference` asserts no start pose (it is the robot's; the stream, at
+    rest at its origin, is anchored there); `ssmp sil` puts its plant at the origin."""
+    import argparse
+    import contextlib
+
+    from ssmp_ctrl.cli.controller import live_setup, spec_of
+
+    args = argparse.Namespace(
+        reference=f"udp:{_free_port()}", initial=None, trajectory="circle",
+        trajectory_file=None, duration=5.0, anchor="robot" if robot else "world",
+    )  # fmt: skip
+    with contextlib.ExitStack() as stack:
+        traj, _ = live_setup(args, Config(), stack, robot)
+        spec = spec_of(args, traj, False, robot)
+    assert spec.initial_pose == initial and spec.reference == args.reference
+    d = traj.at(0.0)
+    assert (d.x, d.y, d.phi, d.v) == (0.0, 0.0, 0.0, 0.0)

@@ -34,7 +34,8 @@ def add_reference_option(p: argparse.ArgumentParser) -> None:
         metavar="SOURCE",
         help="follow paths and twists streamed to udp:PORT, udp:HOST:PORT or unix:PATH "
         "(from `ssmp send-path`, `ssmp teleop`, the ROS 2 bridge) instead of --trajectory; "
-        "starts at rest at --initial (default 0,0,0); runs until --duration or Ctrl-C",
+        "starts at rest at --initial (default 0,0,0), which --anchor robot moves to the "
+        "robot's first pose with the whole stream; runs until --duration or Ctrl-C",
     )
 
 
@@ -97,8 +98,11 @@ def start_observers(args: argparse.Namespace, stack: contextlib.ExitStack):
     return writer
 
 
-def live_setup(args: argparse.Namespace, cfg: Config, stack: contextlib.ExitStack):
-    """(trajectory, feed) of a run with --reference; the source's socket is bound here."""
+def live_setup(
+    args: argparse.Namespace, cfg: Config, stack: contextlib.ExitStack, robot: bool = False
+):
+    """(trajectory, feed) of a run with --reference; the source's socket is bound here.
+    `robot` (`ssmp run`): the start pose stays the robot's unless --initial asserts one."""
     from ssmp_ctrl.core.live import prepare
     from ssmp_ctrl.runtime.live_source import LiveFeed, SocketSource, parse_address
     from ssmp_ctrl.runtime.session import live_trajectory
@@ -112,9 +116,12 @@ def live_setup(args: argparse.Namespace, cfg: Config, stack: contextlib.ExitStac
             "followed on the loop's own clock"
         )
     prepare()
-    if args.initial is None:
+    if args.initial is None and not robot:  # the SIL plant starts there too
         args.initial = (0.0, 0.0, 0.0)
-    traj = live_trajectory(cfg, args.initial)
+    # The stream's frame: at rest at its first pose, --initial or the origin. Anchored to
+    # the robot (`--anchor robot`), that pose is moved to the robot's first pose, and the
+    # whole stream with it; `--anchor world` takes the stream in world coordinates.
+    traj = live_trajectory(cfg, args.initial or (0.0, 0.0, 0.0))
     source = SocketSource(address)
     stack.callback(source.close)
     print(f"reference: listening on {address}", flush=True)
@@ -169,7 +176,7 @@ def controller_run(
     with contextlib.ExitStack() as stack:
         feed = None
         if getattr(args, "reference", None):
-            traj, feed = live_setup(args, cfg, stack)
+            traj, feed = live_setup(args, cfg, stack, robot)
         else:
             traj = make_trajectory(args.trajectory, args.trajectory_file)
         spec = spec_of(args, traj, lockstep, robot)

@@ -315,17 +315,27 @@ def offset_start(
 class Anchored:
     """`base` moved rigidly so that it starts at `pose` (x, y in m, φ in rad): turned by
     φ − φ_d(0) about its start, then translated there. v_d, ω_d and their derivatives are
-    those of `base` (a rigid motion changes neither)."""
+    those of `base` (a rigid motion changes neither).
+
+    The start d(0) is taken once, when anchored: a live reference (`core.live`) changes
+    as its stream is applied, and its stream is moved by the transform of its first pose
+    (at rest, where it started) to the robot's, whatever comes later."""
 
     base: Trajectory
     pose: tuple[float, float, float]
+    start: Desired | None = None  # base.at(0) when anchored (None: taken now)
+
+    def __post_init__(self) -> None:
+        if self.start is None:
+            object.__setattr__(self, "start", self.base.at(0.0))
 
     @property
     def default_duration_s(self) -> float:
         return self.base.default_duration_s
 
     def at(self, t: float) -> Desired:
-        d0, d = self.base.at(0.0), self.base.at(t)
+        d0, d = self.start, self.base.at(t)
+        assert d0 is not None  # set in __post_init__
         x, y, phi = self.pose
         turn = phi - d0.phi
         c, s = math.cos(turn), math.sin(turn)
