@@ -90,12 +90,24 @@ class _PlantBus:
 
     def __init__(self, plant: Host):
         self.plant = plant
+        self.tasks: list = []  # python-can's periodic tasks started through here
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self.plant._send([msg])
 
     def send_periodic(self, msg: can.Message, period: float, *args, **kwargs):
-        return self.plant.bus.send_periodic(msg, period, *args, **kwargs)
+        task = self.plant.bus.send_periodic(msg, period, *args, **kwargs)
+        self.tasks.append(task)
+        return task
+
+    def join_tasks(self, timeout_s: float) -> None:
+        """Wait for the stopped periodic tasks' threads: python-can's `stop` does not, and
+        a send in flight when the bus shuts down raises in that thread."""
+        for task in self.tasks:
+            thread = getattr(task, "thread", None)
+            if thread is not None and getattr(task, "stopped", False):
+                thread.join(timeout_s)
+        self.tasks = [t for t in self.tasks if not getattr(t, "stopped", False)]
 
 
 class EmulatedDrive:
@@ -520,7 +532,8 @@ class Cia402Drives:
     def __init__(self, plant: Host):
         self.plant = plant
         self.eds = plant.cfg.drives.cia402.eds or str(eds_path())  # what the drives are
-        self.network = canopen.Network(_PlantBus(plant))  # type: ignore[arg-type]
+        self._plant_bus = _PlantBus(plant)
+        self.network = canopen.Network(self._plant_bus)  # type: ignore[arg-type]
         self.drives = [EmulatedDrive(self, w, n) for w, n in enumerate(plant.cfg.drives.node_ids)]
         ids = plant.cfg.drives.node_ids
         self._sdo_rx = {0x600 + n for n in ids}
@@ -627,6 +640,7 @@ class Cia402Drives:
     def close(self) -> None:
         for d in self.drives:
             d.node.nmt.stop_heartbeat()
+        self._plant_bus.join_tasks(1.0)  # before the caller shuts the bus down
 
 
 # --- fault injection (hil_sim.faults) on the drives' own frames ----------------------------
