@@ -37,7 +37,9 @@ BOUND_S = 0.1
 def test_drives_stop_on_their_own_when_the_controller_dies(
     driver: str, kill: signal.Signals
 ) -> None:
-    m = measure_stop(driver, kill, free_udp_port())  # with the driver's CONFIGS entry
+    # with the driver's CONFIGS entry; watched 1 s after the kill, so that a listener
+    # starved for a few hundred ms on a loaded machine still sees the plant sending on
+    m = measure_stop(driver, kill, free_udp_port(), observe_s=1.0)
     assert m.torque_before_Nm > 1.0, "the drives were not applying torque before the kill"
     assert m.latency_s is not None, f"a drive never stopped: {m}"
     assert m.latency_s <= BOUND_S, f"stop latency {m.latency_s * 1e3:.1f} ms: {m}"
