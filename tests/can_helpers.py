@@ -161,32 +161,66 @@ def run_in_process(
     channel: str | None = None,
     log_path: Path | None = None,
     peer=None,
+    trajectory=None,
+    feed=None,
+    plant_pose: tuple[float, float, float] | None = None,
 ) -> InProcessRun:
     """`run_controller` against a plant thread (or none) on a fresh virtual channel.
 
     `peer(channel)` may return a context manager started before the controller (e.g.
-    `FakeDrives`); `node_cls=None` runs without a plant."""
+    `FakeDrives`); `node_cls=None` runs without a plant. `trajectory` (default: the
+    spec's by name), `feed` (a live reference) and `plant_pose` (where the robot stands;
+    default the spec's initial pose) are passed on."""
     channel = channel or virtual_channel()
     bus = can.Bus(interface="virtual", channel=channel)
     plant_bus = can.Bus(interface="virtual", channel=channel)
     plant = None
+    traj = trajectory if trajectory is not None else make_trajectory(spec.trajectory)
     try:
         with contextlib.ExitStack() as stack:
             if peer is not None:
                 stack.enter_context(peer(channel))
             if node_cls is not None:
-                node = node_cls(plant_bus, cfg, spec.initial_pose, spec.lockstep)
+                pose = plant_pose if plant_pose is not None else spec.initial_pose
+                node = node_cls(plant_bus, cfg, pose, spec.lockstep)
                 plant = PlantThread(node, idle_timeout_s=None)
                 node.plant_thread = plant  # type: ignore[attr-defined]  # for HookedNode
                 plant.start()
                 stack.callback(plant.stop, 5.0)
             result, summary = run_controller(
-                cfg, bus, make_trajectory(spec.trajectory), spec, out, log_path=log_path
+                cfg, bus, traj, spec, out, log_path=log_path, feed=feed
             )
     finally:
         bus.shutdown()
         plant_bus.shutdown()
     return InProcessRun(result, summary, out, log_path or out / "frames.log", plant)
+
+
+@contextlib.contextmanager
+def lockstep_master(cfg: Config, decode) -> Iterator:
+    """A master on a fresh `virtual` channel with the lockstep SIL plant (a thread) on
+    it, for tests that play the controller frame by frame. Yields `(master, sync)`:
+    `sync(frame, done)` sends the SYNC `frame` and returns the frames `decode`d from
+    what comes back until `done(frames)` (3 s for each, else an assertion)."""
+    channel = virtual_channel()
+    master = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    node = PlantNode(can.Bus(interface="virtual", channel=channel), cfg, lockstep=True)
+    plant = PlantThread(node, shutdown_bus=True, idle_timeout_s=None).start()
+
+    def sync(frame: can.Message, done) -> list:
+        master.send(frame)
+        got: list = []
+        while not done(got):
+            msg = master.recv(3.0)
+            assert msg is not None, "no answer to SYNC"
+            got.append(decode(msg))
+        return got
+
+    try:
+        yield master, sync
+    finally:
+        plant.stop(3.0)
+        master.shutdown()
 
 
 class HookedNode(PlantNode):

@@ -8,17 +8,21 @@ tests/test_controller_death.py.
 from __future__ import annotations
 
 import dataclasses
-import uuid
 from pathlib import Path
 
-import can
 import pytest
-from can_helpers import read_frames, run_in_process, spec_for, tx_frames
+from can_helpers import lockstep_master, read_frames, run_in_process, spec_for, tx_frames
 
 from hil_sim.motor import Motor, MotorParams
-from hil_sim.node import PlantNode, PlantThread
+from hil_sim.node import PlantNode
 from ssmp_ctrl.params import Config, Sil
-from ssmp_ctrl.protocol.frames import DriveFault, DriveState, SsmpProtocol, TorqueCommand
+from ssmp_ctrl.protocol.frames import (
+    DriveFault,
+    DriveState,
+    SsmpProtocol,
+    TorqueCommand,
+    WheelFeedback,
+)
 
 DT = 0.002
 
@@ -98,32 +102,21 @@ def test_lockstep_node_reports_the_timeout_in_its_feedback() -> None:
     answers FAULT COMMAND_TIMEOUT with zero torque, on every wheel."""
     cfg = Config(sil=Sil(torque_lag_s=0.0, command_timeout_s=0.02))
     protocol = SsmpProtocol(cfg.frames, cfg.drives.node_ids)
-    channel = f"ssmp-test-{uuid.uuid4().hex}"
-    master = can.Bus(interface="virtual", channel=channel)
-    plant = PlantThread(
-        PlantNode(can.Bus(interface="virtual", channel=channel), cfg, lockstep=True),
-        shutdown_bus=True,
-        idle_timeout_s=None,
-    ).start()
-    try:
 
-        def sync(cycle: int) -> dict[int, tuple[int, int, float]]:
-            master.send(protocol.encode_sync(cycle))
-            got: dict[int, tuple[int, int, float]] = {}
-            while len(got) < 4:
-                msg = master.recv(3.0)
-                assert msg is not None, "no answer to SYNC"
-                fb = protocol.decode(msg)
-                if type(fb).__name__ == "WheelFeedback" and fb.counter == (cycle + 1) & 0xF:
-                    got[fb.wheel] = (fb.drive_state, fb.fault_code, fb.torque_Nm)
-            return got
+    def answers_of(cycle: int):
+        def done(frames) -> bool:
+            return len({f.wheel for f in frames if is_answer(f)}) == 4
 
+        def is_answer(f) -> bool:
+            return isinstance(f, WheelFeedback) and f.counter == (cycle + 1) & 0xF
+
+        got = sync(protocol.encode_sync(cycle), done)
+        return {f.wheel: (f.drive_state, f.fault_code, f.torque_Nm) for f in got if is_answer(f)}
+
+    with lockstep_master(cfg, protocol.decode) as (master, sync):
         for w in range(4):
             master.send(protocol.encode_torque(w, 10.0, True, 0))
-        answers = [sync(c) for c in range(12)]
-    finally:
-        plant.stop(3.0)
-        master.shutdown()
+        answers = [answers_of(c) for c in range(12)]
     enabled = (int(DriveState.ENABLED), int(DriveFault.NONE), 10.0)
     timed_out = (int(DriveState.FAULT), int(DriveFault.COMMAND_TIMEOUT), 0.0)
     assert all(a == {w: enabled for w in range(4)} for a in answers[:10])

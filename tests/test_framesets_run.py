@@ -18,6 +18,7 @@ import can
 import numpy as np
 import pytest
 from can_helpers import (
+    lockstep_master,
     read_frames,
     read_summary,
     run_in_process,
@@ -29,7 +30,7 @@ from can_helpers import (
 )
 
 from drivers.generic import GenericDriver, MultiWheelDriver
-from hil_sim.node import PlantNode, PlantThread
+from hil_sim.node import PlantNode
 from ssmp_ctrl.cli import main
 from ssmp_ctrl.core.record import COLUMNS
 from ssmp_ctrl.errors import BusError, ConfigError
@@ -243,43 +244,31 @@ def test_lockstep_drives_time_out_without_commands(frame_set: str) -> None:
     cfg = _cfg(frame_set, sil=Sil(torque_lag_s=0.0, command_timeout_s=0.02))
     cfg = dataclasses.replace(cfg, bus=Bus(fd=True))
     p = protocol_for(cfg)
-    channel = f"ssmp-test-{uuid.uuid4().hex}"
-    master = can.Bus(interface="virtual", channel=channel)
-    plant = PlantThread(
-        PlantNode(can.Bus(interface="virtual", channel=channel), cfg, lockstep=True),
-        shutdown_bus=True,
-        idle_timeout_s=None,
-    ).start()
-    status: dict[int, tuple[float, int]] = {}
-    try:
+    status: dict[int, tuple[float, int]] = {}  # packed: torque and fault code, when sent
 
-        def sync(cycle: int) -> dict[int, tuple[int, int, float]]:
-            master.send(p.encode_sync(cycle))
-            got: dict[int, tuple[int, int, float]] = {}
-            while len(got) < 4:
-                msg = master.recv(3.0)
-                assert msg is not None, "no answer to SYNC"
-                frame = p.decode(msg)
-                if isinstance(frame, DriveStatus):
-                    for w, t, c in zip(frame.wheels, frame.torque_Nm, frame.fault_code):
-                        status[w] = (t, c)
-                if isinstance(frame, DriveFeedback) and frame.feedback[0].counter == (
-                    (cycle + 1) & 0xF
-                ):
-                    for fb in frame.feedback:
-                        t, c = (
-                            status[fb.wheel]
-                            if frame_set == "packed"
-                            else (fb.torque_Nm, fb.fault_code)
-                        )
-                        got[fb.wheel] = (fb.drive_state, c, t)
-            return got
+    def answers_of(cycle: int) -> dict[int, tuple[int, int, float]]:
+        def is_answer(f) -> bool:
+            return isinstance(f, DriveFeedback) and f.feedback[0].counter == (cycle + 1) & 0xF
 
+        def done(frames) -> bool:
+            return len({fb.wheel for f in frames if is_answer(f) for fb in f.feedback}) == 4
+
+        got: dict[int, tuple[int, int, float]] = {}
+        for frame in sync(p.encode_sync(cycle), done):
+            if isinstance(frame, DriveStatus):
+                for w, t, c in zip(frame.wheels, frame.torque_Nm, frame.fault_code):
+                    status[w] = (t, c)
+            if is_answer(frame):
+                for fb in frame.feedback:
+                    t, c = (
+                        status[fb.wheel] if frame_set == "packed" else (fb.torque_Nm, fb.fault_code)
+                    )
+                    got[fb.wheel] = (fb.drive_state, c, t)
+        return got
+
+    with lockstep_master(cfg, p.decode) as (master, sync):
         master.send(p.encode_torques([10.0] * 4, [True] * 4, 0)[0])
-        answers = [sync(c) for c in range(12)]
-    finally:
-        plant.stop(3.0)
-        master.shutdown()
+        answers = [answers_of(c) for c in range(12)]
     # packed: the fast frame says the state every cycle; the measured torque comes with
     # the status frames (every 10th feedback, and at once with the fault code); 10 N·m
     # is 62.5 steps of 0.16 N·m: 9.92 N·m after rounding half to even

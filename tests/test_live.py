@@ -13,17 +13,15 @@ import math
 import socket
 import subprocess
 
-import can
 import numpy as np
 import pytest
 from can_helpers import (
+    run_in_process,
     ssmp_argv,
     ssmp_env,
     ssmp_process,
-    virtual_channel,
 )
 
-from hil_sim.node import PlantNode, PlantThread
 from ssmp_ctrl.core.controller import Controller, Measurement
 from ssmp_ctrl.core.live import (
     LiveTrajectory,
@@ -46,7 +44,7 @@ from ssmp_ctrl.runtime.live_source import (
     read_updates,
 )
 from ssmp_ctrl.runtime.replay import check, load_run_info
-from ssmp_ctrl.runtime.session import RunSpec, live_trajectory, run_controller
+from ssmp_ctrl.runtime.session import RunSpec, live_trajectory
 
 FIELDS = ("x", "y", "phi", "v", "omega", "v_dot", "omega_dot")
 
@@ -273,20 +271,8 @@ def _live_run(tmp_path, script, duration_s, start=(0.0, 0.0, 0.0), **reference):
     spec = RunSpec("live", None, duration_s, start, True, reference="scripted")
     traj = live_trajectory(cfg, start)
     feed = LiveFeed(ScriptedSource(script), traj)
-    channel = virtual_channel()
-    bus = can.Bus(interface="virtual", channel=channel)
-    plant_bus = can.Bus(interface="virtual", channel=channel)
-    try:
-        plant = PlantThread(PlantNode(plant_bus, cfg, start, True), idle_timeout_s=None)
-        plant.start()
-        try:
-            result, summary = run_controller(cfg, bus, traj, spec, tmp_path, feed=feed)
-        finally:
-            plant.stop(5.0)
-    finally:
-        bus.shutdown()
-        plant_bus.shutdown()
-    return result, summary, traj
+    run = run_in_process(cfg, spec, tmp_path, trajectory=traj, feed=feed)
+    return run.result, run.summary, traj
 
 
 def test_lockstep_sil_follows_a_switched_stream_and_ends_at_rest(tmp_path):
@@ -458,19 +444,8 @@ def test_lockstep_run_with_a_reference_starts_from_the_robot_and_follows_the_mov
     spec = RunSpec("live", None, 8.0, None, True, anchor="robot", reference="scripted")
     traj = live_trajectory(cfg, (0.0, 0.0, 0.0))
     feed = LiveFeed(ScriptedSource([(0.5, straight(speed=0.3))]), traj)
-    channel = virtual_channel()
-    bus = can.Bus(interface="virtual", channel=channel)
-    plant_bus = can.Bus(interface="virtual", channel=channel)
-    try:
-        plant = PlantThread(PlantNode(plant_bus, cfg, ROBOT, True), idle_timeout_s=None)
-        plant.start()
-        try:
-            result, summary = run_controller(cfg, bus, traj, spec, tmp_path, feed=feed)
-        finally:
-            plant.stop(5.0)
-    finally:
-        bus.shutdown()
-        plant_bus.shutdown()
+    run = run_in_process(cfg, spec, tmp_path, trajectory=traj, feed=feed, plant_pose=ROBOT)
+    result, summary = run.result, run.summary
     assert result.state.name == "STOPPED", result.message
     assert summary["start_pose"] == pytest.approx(list(ROBOT), abs=1e-3)
     assert summary["anchor"] == "robot" and summary["reference"]["paths"] == 1

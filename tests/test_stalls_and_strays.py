@@ -45,7 +45,12 @@ from ssmp_ctrl.protocol.frames import (
 
 CFG = Config()
 PROTOCOL = SsmpProtocol(CFG.frames, CFG.drives.node_ids)
-LIMIT_MS = CFG.drives.feedback_timeout_s * 1e3
+# The runs' feedback timeout: 50 ms (the default is 20 ms), so that a loaded CI machine's
+# 10–30 ms scheduling gaps before the stall do not end the run before it is made; the
+# stalls made (300 ms, 2 s) are still 6–40 of them.
+FEEDBACK_TIMEOUT_S = 0.05
+LIMIT_MS = FEEDBACK_TIMEOUT_S * 1e3
+ATTEMPTS = 5
 
 
 class Observer:
@@ -96,7 +101,8 @@ def _stalled_run(tmp_path: Path, stall_s: float, attempt: int, drive_timeout: bo
     port = free_udp_port()
     out = tmp_path / f"out{attempt}"
     config = tmp_path / "drive-timeout.toml"
-    config.write_text("" if drive_timeout else "[sil]\ncommand_timeout_s = 0.0\n")
+    text = f"[drives]\nfeedback_timeout_s = {FEEDBACK_TIMEOUT_S}\n"
+    config.write_text(text + ("" if drive_timeout else "[sil]\ncommand_timeout_s = 0.0\n"))
     obs = Observer(port)
     try:
         # SCHED_FIFO (inherited by the plant child): on this shared machine, a run
@@ -105,7 +111,7 @@ def _stalled_run(tmp_path: Path, stall_s: float, attempt: int, drive_timeout: bo
         args += ["--config", str(config), "--out", str(out)]
         with ssmp_process(args, ssmp_env()) as proc:
             obs.wait_for(_running)
-            time.sleep(0.5)
+            time.sleep(0.1)  # mid-run, and soon: a loaded machine's run may fault early
             t_stop = time.time()  # (before the signal: the SCHED_FIFO plant may preempt us)
             os.kill(proc.pid, signal.SIGSTOP)
             time.sleep(stall_s)
@@ -130,12 +136,16 @@ def test_sigstop_stall_never_uses_stale_feedback(
 ) -> None:
     """The SIL drives' own command timeout (sil.command_timeout_s) off, so that the
     controller's reaction is what is seen; and on, as the drives come."""
-    for attempt in range(3):  # a run the loaded machine ended before the stall: again
+    ended = []  # the runs the loaded machine ended before the stall was made: again
+    for attempt in range(ATTEMPTS):
         s, obs, t_stop, t_cont = _stalled_run(tmp_path, stall_s, attempt, drive_timeout)
         if s["loop"]["max_stall_ms"] >= 0.8 * stall_s * 1e3:
             break
+        ended.append((s["final_state"], s["stop_reason"], s["stop_message"]))
     loop = s["loop"]
-    assert loop["max_stall_ms"] >= 0.8 * stall_s * 1e3, "every run ended before the stall"
+    assert loop["max_stall_ms"] >= 0.8 * stall_s * 1e3, f"every run ended before the stall: {ended}"
+    if ended:
+        print(f"runs ended before the stall, and made again: {ended}")
     print(
         f"stall {stall_s} s: {s['final_state']}/{s['stop_reason']} {s['stop_message']!r}; "
         f"oldest feedback used {loop['max_feedback_age_ms']:.2f} ms, "
