@@ -300,19 +300,27 @@ def test_watchdog_stops_an_abandoned_axis_seen_from_a_third_node() -> None:
     ):
         axes = node.drives.axes  # type: ignore[union-attr]
 
-        def command() -> None:
-            for n in (1, 2, 3, 4):
-                master.send(p.set_input_torque.message(n, 0.5))
+        def command() -> None:  # a controller at 200 Hz; it re-arms an axis that left
+            for a in axes:  # CLOSED_LOOP (this test thread stalled beyond the watchdog)
+                if a.state != 8:
+                    master.send(p.clear_errors.message(a.node_id, 0))
+                    _arm(master, a.node_id, 0.5)
+                else:
+                    master.send(p.set_input_torque.message(a.node_id, 0.5))
 
-        for n in (1, 2, 3, 4):
-            master.send(p.clear_errors.message(n, 0))
-            _arm(master, n, 0.5)
-        assert _wait(lambda: all(a.state == 8 for a in axes), keep_alive=command)
-        t_end = time.monotonic() + 0.3
-        while time.monotonic() < t_end:  # a controller at 200 Hz
-            for n in (1, 2, 3, 4):
-                master.send(p.set_input_torque.message(n, 0.5))
-            time.sleep(0.005)
+        def armed_for(seconds: float) -> bool:  # every axis in CLOSED_LOOP throughout
+            t_end = time.monotonic() + seconds
+            while time.monotonic() < t_end:
+                command()
+                if not all(a.state == 8 for a in axes):
+                    return False
+                time.sleep(0.005)
+            return True
+
+        for _ in range(5):  # a loaded machine's stall of this thread disarms them: again
+            assert _wait(lambda: all(a.state == 8 for a in axes), keep_alive=command)
+            if armed_for(0.3):
+                break
         assert all(a.state == 8 for a in axes)
         last_cmd = time.time()  # python-can timestamps are epoch seconds
         while observer.recv(0) is not None:
