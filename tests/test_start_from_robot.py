@@ -16,7 +16,7 @@ from hil_sim.node import start_plant_thread
 from ssmp_ctrl.cli import main
 from ssmp_ctrl.core.kinematic import wrap_angle
 from ssmp_ctrl.core.trajectory import SampledPath, anchored, make_trajectory
-from ssmp_ctrl.params import Config, Controller, load_config
+from ssmp_ctrl.params import Config, Controller, Drives, Sil, load_config
 from ssmp_ctrl.protocol.frames import LocPose, LocVelocity, SsmpProtocol
 from ssmp_ctrl.runtime.cycle import ControlCycle
 from ssmp_ctrl.runtime.replay import check, load_run_info
@@ -221,3 +221,41 @@ def test_run_shows_only_robot_options(capsys) -> None:
     for plant_only in ("--plant-friction", "--lockstep", "--fault"):
         assert plant_only not in text
     assert "--anchor" in text and "default: robot" in text
+
+
+# --- a backlog at the start, real time -------------------------------------------------
+@pytest.mark.slow
+def test_a_backlog_queued_before_the_first_cycle_never_faults_the_run(tmp_path, monkeypatch):
+    """Frames pile up in the receive queue between the start-up and the first cycle (here
+    the start of the GC discipline made 0.8 s slow, as a collection is in a slow VM: some
+    4800 frames of the real-time plant, 19× what one cycle drains). ENABLING drains them
+    256 a cycle and waits for fresh ENABLED feedback; the watchdogs start with RUNNING,
+    so the stale backlog never faults the run (issue 11: frames on the bus before the
+    start never fault it)."""
+    from ssmp_ctrl.runtime import gc_policy
+
+    start = gc_policy.GcDiscipline.start
+
+    def slow_start(self) -> None:
+        start(self)
+        time.sleep(0.8)
+
+    monkeypatch.setattr(gc_policy.GcDiscipline, "start", slow_start)
+    # watchdogs that a loaded machine's scheduling gaps do not trip, all far below 0.8 s
+    cfg = Config(drives=Drives(feedback_timeout_s=0.2), sil=Sil(command_timeout_s=0.3))
+    channel = virtual_channel()
+    bus = can.Bus(interface="virtual", channel=channel)
+    plant_bus = can.Bus(interface="virtual", channel=channel)
+    plant = start_plant_thread(cfg, plant_bus, ROBOT, False, idle_timeout_s=None)
+    try:
+        time.sleep(0.3)
+        spec = RunSpec("circle", None, 1.0, None, False, "robot")
+        _, summary = run_controller(
+            cfg, bus, make_trajectory("circle"), spec, tmp_path, log_channel=channel
+        )
+    finally:
+        plant.stop()
+        bus.shutdown()
+        plant_bus.shutdown()
+    assert summary["loop"]["frames_in"] > 4000  # the backlog was read (and logged)
+    assert summary["stop_reason"] not in ("LOCALIZATION_LOST", "FEEDBACK_TIMEOUT")

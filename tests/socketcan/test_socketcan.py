@@ -59,6 +59,8 @@ max_step_s = 0.02       # RK4 sub-steps of 20 ms (default 1 ms: too slow under e
 [drives]
 enable_timeout_s = 10.0
 feedback_timeout_s = 1.0
+[safety]
+localization_timeout_s = 2.0  # (0.5 s: a loaded host's emulated VM once took 431 ms for a cycle)
 [sil]
 feedback_rate_hz = 20.0
 localization_rate_hz = 20.0
