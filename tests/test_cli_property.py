@@ -18,6 +18,7 @@ import collections
 import contextlib
 import io
 import math
+import os
 import signal
 import traceback
 from pathlib import Path
@@ -219,7 +220,15 @@ def files(tmp_path_factory):
     run = run_in_process(Config(), spec_for(0.2), tmp / "run")
     # the first figures import matplotlib (seconds): not counted in a case's time
     assert main(["simulate", "--duration", "0.01", "--out", str(tmp / "warm")]) == 0
-    return tmp, run.log
+    # relative paths drawn ("", ".", "-", "~", "nope/none.csv") land here, not in the
+    # checkout (a drawn `--out .` once wrote a run into the repository's root)
+    cwd = os.getcwd()
+    (tmp / "cwd").mkdir()
+    os.chdir(tmp / "cwd")
+    try:
+        yield tmp, run.log
+    finally:
+        os.chdir(cwd)
 
 
 @pytest.mark.parametrize("command", _COMMANDS)
