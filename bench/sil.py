@@ -112,38 +112,78 @@ def bench_sil_realtime(s: Settings) -> list[Row]:
     )
 
 
-def bench_lockstep_sil(s: Settings) -> list[Row]:
-    """Lockstep SIL on `virtual` (`run_controller` + the plant in a thread, as `ssmp sil
-    --bus virtual --lockstep`): simulated s per wall s of the run itself."""
+def _lockstep_run(cfg: Config, duration: float, in_process: bool) -> tuple[float, dict]:
+    """One lockstep circle as `ssmp sil --bus virtual --lockstep` runs it: on the
+    in-process bus (the plant stepped by the controller's sends), or with
+    `--plant-thread` (the plant in a thread on a virtual channel). Wall s, summary."""
+    from hil_sim.inprocess import LockstepBus, attach_plant
     from hil_sim.node import start_plant_thread
     from ssmp_ctrl.runtime.session import RunSpec, run_controller
 
-    cfg, traj = Config(), Circle()
-    duration = 2 * s.rt_s
     spec = RunSpec("circle", None, duration, INITIAL, True)
-    channel = f"bench-lockstep-{os.getpid()}"
-    bus, pbus = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
-    plant = start_plant_thread(cfg, pbus, INITIAL, True, idle_timeout_s=None, grace_s=0.05)
-    load1 = os.getloadavg()[0]
+    if in_process:
+        bus = LockstepBus("bench")
+        plant = attach_plant(cfg, bus, INITIAL)
+        buses = [bus]
+    else:
+        channel = f"bench-lockstep-{os.getpid()}"
+        bus, pbus = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
+        plant = start_plant_thread(cfg, pbus, INITIAL, True, idle_timeout_s=None, grace_s=0.05)
+        buses = [bus, pbus]
     try:
         with tempfile.TemporaryDirectory(prefix="ssmp-bench-ls-") as tmp:
             t0 = time.perf_counter()
-            _, summary = run_controller(cfg, bus, traj, spec, Path(tmp))
+            _, summary = run_controller(cfg, bus, Circle(), spec, Path(tmp))
             wall = time.perf_counter() - t0
     finally:
         plant.stop(5.0)
-        bus.shutdown()
-        pbus.shutdown()
-    factor = duration / wall
+        for b in buses:
+            b.shutdown()
+    return wall, summary
+
+
+def bench_lockstep_sil(s: Settings) -> list[Row]:
+    """Lockstep SIL on `virtual` (`run_controller` + the plant, as `ssmp sil --bus virtual
+    --lockstep`): simulated s per wall s of the run itself, on the in-process bus (the
+    default) and with the plant in a thread (`--plant-thread`), alternating, two runs
+    each: the faster of each, and their ratio."""
+    cfg = Config()
+    duration = 2 * s.rt_s
+    load0 = os.getloadavg()[0]
+    walls: dict[bool, list[float]] = {True: [], False: []}
+    summaries = {}
+    for in_process in (False, True, False, True):
+        wall, summaries[in_process] = _lockstep_run(cfg, duration, in_process)
+        walls[in_process].append(wall)
+    load1 = os.getloadavg()[0]
+    best = {k: min(v) for k, v in walls.items()}
+    factor, threaded = duration / best[True], duration / best[False]
     met = "met" if factor >= LOCKSTEP_TARGET else "missed"
-    gc_ = summary["loop"]["gc"]
+    gc_ = summaries[True]["loop"]["gc"]
+    runs = ", ".join(f"{w:.2f}" for w in walls[True])
+    runs_t = ", ".join(f"{w:.2f}" for w in walls[False])
+    cycles = summaries[True]["loop"]["cycles"]
     return [
         (
-            "lockstep SIL on virtual: real-time factor",
+            "lockstep SIL on virtual: real-time factor (in-process bus)",
             factor,
             "x",
-            f"target ≥ {LOCKSTEP_TARGET:g}: {met}; {duration:g} s simulated in {wall:.2f} s, "
-            f"{summary['final_state']}; load avg {load1:.2f}",
+            f"target ≥ {LOCKSTEP_TARGET:g}: {met}; {duration:g} s simulated in {runs} s "
+            f"({best[True] / cycles * 1e6:.0f} µs a cycle), {summaries[True]['final_state']}; "
+            f"load avg {load0:.2f} → {load1:.2f}",
+        ),
+        (
+            "lockstep SIL on virtual: real-time factor (--plant-thread)",
+            threaded,
+            "x",
+            f"the plant in a thread; {duration:g} s simulated in {runs_t} s, "
+            f"{summaries[False]['final_state']}",
+        ),
+        (
+            "lockstep SIL: in-process / threaded speed",
+            best[False] / best[True],
+            "x",
+            "same run, alternating, best of two each",
         ),
         (
             "lockstep SIL: GC pauses while running",

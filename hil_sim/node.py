@@ -397,7 +397,7 @@ class PlantNode:
         start_timeout_s: float | None,
         grace_s: float,
     ) -> str:
-        handle, monotonic = self.handle, time.monotonic
+        monotonic, lockstep_frame = time.monotonic, self.lockstep_frame
         started = monotonic()
         last_sync: float | None = None
         next_boot = started
@@ -409,10 +409,7 @@ class PlantNode:
                 return EXIT_CONTROLLER_STOPPED
             timeout = POLL_S
             if last_sync is None:
-                if now >= next_boot:
-                    if self.drives is None:  # emulated drives announce themselves
-                        self.send_feedback((0, 0, 0, 0))
-                    next_boot = max(next_boot + BOOT_FEEDBACK_PERIOD_S, now)
+                next_boot = self.boot_feedback(now, next_boot)
                 if start_timeout_s is not None and now - started >= start_timeout_s:
                     return EXIT_START_TIMEOUT
                 timeout = min(timeout, next_boot - now)
@@ -425,22 +422,39 @@ class PlantNode:
             msg = self._recv(max(timeout, 0.0))
             if msg is None:
                 continue
-            frame = handle(msg)
-            if isinstance(frame, DriveFrame) and frame.step and self.drives is not None:
+            if lockstep_frame(msg):
                 last_sync = monotonic()
+
+    def boot_feedback(self, now: float, next_boot: float) -> float:
+        """Lockstep, before the first SYNC: feedback (Counter 0) announces the drives every
+        BOOT_FEEDBACK_PERIOD_S from `next_boot` on (emulated drives announce themselves);
+        the time of the next."""
+        if now >= next_boot:
+            if self.drives is None:
+                self.send_feedback((0, 0, 0, 0))
+            next_boot = max(next_boot + BOOT_FEEDBACK_PERIOD_S, now)
+        return next_boot
+
+    def lockstep_frame(self, msg: can.Message) -> bool:
+        """Lockstep: consume one received frame; a SYNC advances the plant one control
+        period and sends its answer. True for a SYNC (the drives' or SSMP_Sync)."""
+        frame = self.handle(msg)
+        if isinstance(frame, DriveFrame) and frame.step and self.drives is not None:
+            self.step()
+            self.drives.answer()
+            return True
+        if isinstance(frame, Sync):
+            counter = (frame.cycle + 1) & 0xF
+            if self.drives is None:
+                self.step()
+                self.send_feedback((counter,) * 4)  # type: ignore[arg-type]
+            elif self.drives.steps_on_ssmp_sync:
                 self.step()
                 self.drives.answer()
-            elif isinstance(frame, Sync):
-                last_sync = monotonic()
-                counter = (frame.cycle + 1) & 0xF
-                if self.drives is None:
-                    self.step()
-                    self.send_feedback((counter,) * 4)  # type: ignore[arg-type]
-                elif self.drives.steps_on_ssmp_sync:
-                    self.step()
-                    self.drives.answer()
-                self.send_localization(counter)
-                self._send([self.protocol.encode_sim_step(frame.cycle)])
+            self.send_localization(counter)
+            self._send([self.protocol.encode_sim_step(frame.cycle)])
+            return True
+        return False
 
     def _run_realtime(
         self,

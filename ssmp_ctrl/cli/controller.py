@@ -148,11 +148,14 @@ def controller_run(
     wrap_bus=None,
     figures: bool = True,
     robot: bool = False,
+    bus_factory=None,
 ) -> int:
     """Open the bus, start the plant if any, run the loop, write DIR; the exit code.
 
     `start_plant(cfg, bus kwargs, spec, exit stack)` starts a SIL plant beside the
-    controller; `wrap_bus(bus)` wraps the controller's own bus (fault injection)."""
+    controller; `wrap_bus(bus)` wraps the controller's own bus (fault injection);
+    `bus_factory()` opens the controller's bus instead of `open_bus` (lockstep SIL's
+    in-process bus)."""
     from ssmp_ctrl.core.trajectory import make_trajectory
     from ssmp_ctrl.runtime.framelog import check_log_path
     from ssmp_ctrl.runtime.idplan import check_id_plan
@@ -182,7 +185,7 @@ def controller_run(
         spec = spec_of(args, traj, lockstep, robot)
         telemetry = start_observers(args, stack)
         apply_realtime(args)
-        bus = open_bus(bus_cfg)
+        bus = open_bus(bus_cfg) if bus_factory is None else bus_factory()
         stack.callback(bus.shutdown)
         ensure_out_dir(args.out)  # once the bus is there, before the plant
         if wrap_bus is not None:

@@ -44,6 +44,12 @@ def add_arguments(name: str, p: argparse.ArgumentParser) -> None:
     add_bus_options(p)
     p.add_argument("--lockstep", action="store_true", help="one plant step per SYNC")
     p.add_argument(
+        "--plant-thread",
+        action="store_true",
+        help="lockstep on virtual: the plant in a thread on the virtual channel (as in real "
+        "time) instead of stepped by the controller's sends on an in-process bus",
+    )
+    p.add_argument(
         "--fault",
         action="append",
         default=[],
@@ -78,9 +84,26 @@ def cmd_sil(args: argparse.Namespace) -> int:
     faults = parse_faults(args.fault)
     cfg = resolve_config(args)
     bus_cfg = _auto(bus_from_args(cfg.bus, args))
+    kwargs = resolve(bus_cfg)
+    # lockstep on virtual: one thread, the plant stepped by the controller's sends
+    in_process = args.lockstep and kwargs.get("interface") == "virtual" and not args.plant_thread
+    sync_bus = None
+
+    def open_sync_bus():
+        nonlocal sync_bus
+        from hil_sim.inprocess import LockstepBus
+
+        sync_bus = LockstepBus(str(kwargs.get("channel", "lockstep")))
+        return sync_bus
 
     def start_plant(cfg: Config, kwargs: dict, spec: RunSpec, stack: contextlib.ExitStack):
         """The plant beside the controller; the stack stops it and prints its summary."""
+        if sync_bus is not None:
+            from hil_sim.inprocess import attach_plant
+
+            plant = attach_plant(cfg, sync_bus, spec.initial_pose, faults=faults)
+            stack.callback(_stop_plant, plant)
+            return
         if kwargs.get("interface") == "virtual":
             if not spec.lockstep:  # two real-time threads share the GIL: switch more often
                 sys.setswitchinterval(5e-4)
@@ -104,7 +127,10 @@ def cmd_sil(args: argparse.Namespace) -> int:
     def wrap_bus(bus):  # the ctrl-* kinds act on the controller's own bus
         return wrap_controller_bus(bus, faults, cfg, args.lockstep) if faults else bus
 
-    return controller_run(args, cfg, bus_cfg, args.lockstep, start_plant, wrap_bus)
+    return controller_run(
+        args, cfg, bus_cfg, args.lockstep, start_plant, wrap_bus,
+        bus_factory=open_sync_bus if in_process else None,
+    )  # fmt: skip
 
 
 @contextlib.contextmanager

@@ -1,0 +1,146 @@
+"""Lockstep SIL on the in-process bus (`hil_sim.inprocess`): the very run of the plant in
+a thread over `virtual`, bit for bit, for each driver and frame set, with faults; and
+`ssmp sil --lockstep --bus virtual` uses it unless `--plant-thread`."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import can
+import pytest
+from can_helpers import read_frames, virtual_channel
+
+from hil_sim.faults import parse_faults, wrap_controller_bus
+from hil_sim.inprocess import LockstepBus, attach_plant
+from hil_sim.node import EXIT_CONTROLLER_STOPPED, start_plant_thread
+from ssmp_ctrl.cli import main
+from ssmp_ctrl.core.trajectory import make_trajectory, offset_start
+from ssmp_ctrl.params import Config
+from ssmp_ctrl.protocol.frames import Sync, protocol_for
+from ssmp_ctrl.runtime.session import RunSpec, run_controller
+
+DURATION_S = 1.5
+
+
+def _cfg(driver: str, frame_set: str) -> Config:
+    c = Config()
+    return dataclasses.replace(
+        c, drives=dataclasses.replace(c.drives, driver=driver, frame_set=frame_set)
+    )
+
+
+def _run(cfg: Config, out: Path, in_process: bool, faults: tuple[str, ...] = ()):
+    """One lockstep circle as `ssmp sil` runs it: the plant in a thread on a virtual
+    channel (`--plant-thread`), or on the in-process bus."""
+    specs = parse_faults(list(faults))
+    traj = make_trajectory("circle", None)
+    spec = RunSpec("circle", None, DURATION_S, offset_start(traj), True)
+    if in_process:
+        bus = LockstepBus("test")
+        plant = attach_plant(cfg, bus, spec.initial_pose, faults=specs)
+        buses = [bus]
+    else:
+        channel = virtual_channel()
+        bus, pbus = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
+        plant = start_plant_thread(cfg, pbus, spec.initial_pose, True, idle_timeout_s=None,
+                                   faults=specs)  # fmt: skip
+        buses = [bus, pbus]
+    try:
+        ctrl_bus = wrap_controller_bus(bus, specs, cfg, True) if specs else bus
+        _, summary = run_controller(cfg, ctrl_bus, traj, spec, out)
+    finally:
+        stats = plant.stop(5.0)
+        for b in buses:
+            b.shutdown()
+    return summary, stats
+
+
+def _sent_from_first_sync(out: Path, cfg: Config) -> list[tuple[int, bytes]]:
+    """The frames the controller sent from its first SYNC on (IDs and payloads), but
+    for the CANopen master's heartbeat (0x700 + node: a periodic task on the wall clock)."""
+    rows = [
+        r for r in read_frames(out / "frames.log", protocol_for(cfg))
+        if not r.msg.is_rx and not 0x700 <= r.msg.arbitration_id < 0x780
+    ]  # fmt: skip
+    first = next(i for i, r in enumerate(rows) if isinstance(r.frame, Sync))
+    return [(r.msg.arbitration_id, bytes(r.msg.data)) for r in rows[first:]]
+
+
+def _assert_same_run(a: Path, b: Path, sa: dict, sb: dict, cfg: Config) -> None:
+    assert (a / "timeseries.csv").read_bytes() == (b / "timeseries.csv").read_bytes()
+    for key in sa.keys() - {"loop"}:
+        assert sa[key] == sb[key], key
+    for key in ("cycles", "frames_rejected", "frames_unknown", "lockstep"):
+        assert sa["loop"][key] == sb["loop"][key], key
+    # what the controller sent, frame for frame, from its first SYNC on (before it, the
+    # CiA 402 set-up's SDO traffic and the boot feedback depend on the wall clock)
+    assert _sent_from_first_sync(a, cfg) == _sent_from_first_sync(b, cfg)
+
+
+CASES = [
+    ("generic", "classic"),
+    ("generic", "packed"),
+    ("generic", "fd"),
+    ("cia402", "classic"),
+    ("odrive", "classic"),
+]
+
+
+@pytest.mark.parametrize(("driver", "frame_set"), CASES)
+def test_in_process_is_the_threaded_run_bit_for_bit(tmp_path, driver, frame_set) -> None:
+    cfg = _cfg(driver, frame_set)
+    a, b = tmp_path / "thread", tmp_path / "inprocess"
+    sa, plant_a = _run(cfg, a, in_process=False)
+    sb, plant_b = _run(cfg, b, in_process=True)
+    assert (sb["final_state"], sb["stop_reason"]) == ("STOPPED", "NONE")
+    assert sb["cycles"] == round(DURATION_S * cfg.controller.rate_hz)
+    _assert_same_run(a, b, sa, sb, cfg)
+    assert plant_b.exit_reason == EXIT_CONTROLLER_STOPPED
+    assert plant_b.steps == plant_a.steps and plant_b.state == plant_a.state
+    assert plant_b.torque_cmds == plant_a.torque_cmds
+
+
+FAULTS = {
+    "frames": ("drop:0.3,fb,seed=7@0.4+0.3", "duplicate:0.5,loc,seed=2@0.5+0.2",
+               "delay:4,w2@0.8+0.1", "reorder:loc@0.9+0.2", "corrupt:2,p=0.2,seed=5@1+0.1",
+               "flood:2,seed=1@0.2+0.1"),
+    "estop": ("estop@0.6",),
+    "silent": ("silent:w3@0.7",),
+    "ctrl-send-error": ("ctrl-send-error:1@0.5",),
+    "bus-error": ("bus-error:0.5,recv,seed=4@0.5+0.05",),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", FAULTS)
+def test_in_process_with_faults_is_the_threaded_run(tmp_path, name) -> None:
+    cfg = _cfg("generic", "classic")
+    a, b = tmp_path / "thread", tmp_path / "inprocess"
+    sa, _ = _run(cfg, a, False, FAULTS[name])
+    sb, _ = _run(cfg, b, True, FAULTS[name])
+    assert sb["events"], "the faults had an effect"
+    _assert_same_run(a, b, sa, sb, cfg)
+
+
+def test_sil_lockstep_on_virtual_runs_in_process_unless_plant_thread(tmp_path, capsys) -> None:
+    """A third node on the channel sees the threaded plant's frames, none of the
+    in-process run's; both runs are the same."""
+    channel = virtual_channel()
+    base = ["sil", "--bus", "virtual", "--channel", channel, "--lockstep", "--duration", "0.4"]
+    seen = {}
+    for name, extra in (("inprocess", []), ("thread", ["--plant-thread"])):
+        with can.Bus(interface="virtual", channel=channel) as watch:
+            assert main([*base, *extra, "--out", str(tmp_path / name)]) == 0
+            n = 0
+            while watch.recv(0.0) is not None:
+                n += 1
+            seen[name] = n
+        out = capsys.readouterr().out
+        assert ("plant: controller_stopped" if name == "inprocess" else "plant: ") in out
+    assert seen["inprocess"] == 0 and seen["thread"] > 1000
+    a, b = (json.loads((tmp_path / n / "summary.json").read_text()) for n in seen)
+    assert (tmp_path / "inprocess" / "timeseries.csv").read_bytes() == (
+        tmp_path / "thread" / "timeseries.csv"
+    ).read_bytes()
+    assert a["final_state"] == b["final_state"] == "STOPPED"
