@@ -82,6 +82,7 @@ GC_SLACK_S = 0.001  # real-time: collect young generations only with this much t
 POLL_S = 0.05  # longest blocking receive: bounds the reaction to stop and timeouts
 MAX_CATCHUP_STEPS = 5  # real-time: steps run at once after falling behind; more are dropped
 STOP_STATES = frozenset({ControllerState.STOPPED, ControllerState.FAULT, ControllerState.ESTOP})
+_TORQUE_FRAMES = (TorqueCommand, TorqueCommands)
 
 
 def make_emulation(node: PlantNode) -> DriveEmulation | None:
@@ -215,10 +216,10 @@ class PlantNode:
             st.rejected += 1
             return None
         with self._lock:
-            if isinstance(frame, TorqueCommand | TorqueCommands) and self.drives is not None:
-                st.ignored += 1  # these drives do not speak dbc/ssmp.dbc
-                return None
-            if isinstance(frame, TorqueCommand | TorqueCommands):
+            if isinstance(frame, _TORQUE_FRAMES):
+                if self.drives is not None:
+                    st.ignored += 1  # these drives do not speak dbc/ssmp.dbc
+                    return None
                 st.torque_cmds += 1
                 cmds = frame.commands if isinstance(frame, TorqueCommands) else (frame,)
                 for cmd in cmds:
@@ -248,7 +249,7 @@ class PlantNode:
         """Advance the drives and the platform by one control period."""
         with self._lock:
             dt = self.dt_s
-            tau = tuple(m.step(dt) for m in self.motors)
+            tau = tuple([m.step(dt) for m in self.motors])
             u_L, u_R = side_torques(tau)  # type: ignore[arg-type]
             self.state = self.plant.advance(self.state, u_L, u_R, dt)
             self.stats.steps += 1
@@ -272,14 +273,23 @@ class PlantNode:
             else:
                 self.motors[wheel].clear_fault()
 
-    def feedback(self, wheel: int, counter: int) -> WheelFeedback:
-        """The SSMP_Feedback content of `wheel` for the current state."""
+    def feedback(
+        self,
+        wheel: int,
+        counter: int,
+        kinematics: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
+    ) -> WheelFeedback:
+        """The SSMP_Feedback content of `wheel` for the current state (`kinematics`: its
+        wheel angles and speeds, if the caller has them already)."""
         m = self.motors[wheel]
         cpr = m.params.counts_per_rev
+        if kinematics is None:
+            kinematics = (self.state.wheel_angles(), self.state.wheel_speeds(self.cfg.platform.b))
+        angles, speeds = kinematics
         return WheelFeedback(
             wheel,
-            encoder_count(self.state.wheel_angles()[wheel], cpr, self.protocol.encoder_modulo),
-            self.state.wheel_speeds(self.cfg.platform.b)[wheel],
+            encoder_count(angles[wheel], cpr, self.protocol.encoder_modulo),
+            speeds[wheel],
             m.torque_Nm,
             int(m.state),
             int(m.fault),
@@ -300,7 +310,9 @@ class PlantNode:
             counters = tuple(self._fb_counters)  # type: ignore[assignment]
             self._fb_counters = [(c + 1) & 0xF for c in self._fb_counters]
         with self._lock:
-            fbs = [self.feedback(w, counters[w]) for w in range(4)]
+            s = self.state
+            kinematics = (s.wheel_angles(), s.wheel_speeds(self.cfg.platform.b))
+            fbs = [self.feedback(w, counters[w], kinematics) for w in range(4)]
             status = False
             if self.protocol.status:  # packed: every STATUS_EVERY-th, or on a new fault code
                 codes = tuple(fb.fault_code for fb in fbs)
