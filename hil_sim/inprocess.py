@@ -1,24 +1,27 @@
-"""Lockstep SIL in one thread: the plant stepped by the controller's own sends.
+"""Lockstep SIL in one thread: the plant stepped in the controller's thread.
 
 `LockstepBus` is a python-can bus for the controller whose other end is a lockstep
-`PlantNode` in the same thread (`SyncPlant`, `attach_plant`): `send` hands each frame
-to the node at once (`PlantNode.lockstep_frame`: its `handle`; a SYNC makes it `step`
-and send its answer), and what the node sends goes into a deque that the controller's
-`recv` reads. No thread, no copy of a frame, no wait while an answer is there: by the
-time the controller's SYNC send returns, the plant's whole answer is queued.
+`PlantNode` in the same thread (`SyncPlant`, `attach_plant`). `send` queues a copy of
+the frame for the plant; the controller's next `recv` first lets the node consume what
+is queued, in order (`PlantNode.lockstep_frame`: its `handle`; a SYNC makes it `step`
+and send its answer), and then reads the node's frames from a deque. So the plant runs
+where the threaded plant's thread would, while the controller waits for its answer,
+and the answer comes after every frame of the cycle that asked for it. No thread
+hand-off, no deepcopy, no wait: the first receive after a SYNC finds the whole answer.
 
 The node is the same as over `virtual` or udp (`handle`, `step`, `send_feedback`,
 `send_localization`, the emulated drives), on a bus of its own (`PlantPort`), which a
-`hil_sim.faults.FaultInjector` may wrap as ever; only the transport differs. What stays
-outside: no other bus sees these frames (a third node on the `virtual` channel, e.g.
-`ssmp check`, sees nothing), and frames are handed over by reference, so a sender must
-not change a frame it sent (the node builds each frame afresh; python-can's periodic
-tasks, which resend one message object from their own thread, are copied).
+`hil_sim.faults.FaultInjector` may wrap as ever; only the transport differs. No other
+bus sees these frames (a third node on the `virtual` channel, e.g. `ssmp check`, sees
+nothing). Frames from the plant to the controller are handed over by reference (the
+node builds each frame afresh; python-can's periodic tasks, which resend one message
+object from their own thread, are copied); the controller's are copied, since its
+drivers reuse their messages.
 
 Time goes on only for what the threaded plant does on the clock too: the boot feedback
 every BOOT_FEEDBACK_PERIOD_S before the first SYNC and the emulated drives' `tick`
-(ODrive heartbeats), run when the controller receives or sends. A `recv` with a timeout
-and nothing queued sleeps until a frame comes or the timeout passes, as on a real bus.
+(ODrive heartbeats), run when the controller receives. A `recv` with a timeout and
+nothing queued sleeps until a frame comes or the timeout passes, as on a real bus.
 """
 
 from __future__ import annotations
@@ -61,28 +64,28 @@ def _copy(msg: can.Message) -> can.Message:
 
 
 class LockstepBus(can.BusABC):
-    """The controller's end: `send` delivers to the attached plant now, `recv` reads its
-    answers. Software ID filters (python-can's) as on `virtual`; without a plant
-    attached, frames sent go nowhere."""
+    """The controller's end: `send` queues for the attached plant, `recv` lets it serve
+    what is queued and reads its answers. Software ID filters (python-can's) as on
+    `virtual`; without a plant attached, frames sent go nowhere."""
 
     def __init__(self, channel: str = "lockstep", **kwargs: object):
         self.channel_id = channel
         self.channel_info = f"in-process lockstep bus {channel}"
         self.rx: deque[can.Message] = deque()  # frames for the controller
-        self._deliver = None  # the plant's receive (`SyncPlant.deliver`)
+        self.tx: deque[can.Message] = deque()  # frames for the plant, not yet served
+        self._serve = None  # the plant's receive of `tx` (`SyncPlant.serve`)
         self._timers = None  # the plant's clock work; returns the next time it is due
         self._owner = threading.get_ident()  # the thread the plant runs in
         super().__init__(channel, **kwargs)
 
-    def attach(self, deliver, timers) -> None:
-        self._deliver, self._timers = deliver, timers
+    def attach(self, serve, timers) -> None:
+        self._serve, self._timers = serve, timers
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if self._is_shutdown:
             raise can.CanOperationError("the lockstep bus is shut down")
-        deliver = self._deliver
-        if deliver is not None:
-            deliver(msg)
+        if self._serve is not None:
+            self.tx.append(_copy(msg))  # drivers reuse their message objects
 
     def put(self, msg: can.Message) -> None:
         """A frame for the controller (the plant's send)."""
@@ -93,6 +96,8 @@ class LockstepBus(can.BusABC):
         self.rx.append(msg)
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self.tx and self._serve is not None:
+            self._serve()
         rx = self.rx
         if rx and self._filters is None:
             return rx.popleft()
@@ -105,10 +110,14 @@ class LockstepBus(can.BusABC):
         return (rx.popleft() if rx else None), False
 
     def _wait(self, timeout: float | None) -> None:
-        """Until a frame is queued or `timeout` passed; the plant's clock work meanwhile."""
-        rx, timers = self.rx, self._timers
+        """Until a frame is queued or `timeout` passed; the plant's work meanwhile (frames
+        a periodic task sent from its thread, the plant's clock)."""
+        rx = self.rx
         end = math.inf if timeout is None else time.monotonic() + timeout
         while True:
+            serve, timers = self._serve, self._timers
+            if self.tx and serve is not None:
+                serve()
             now = time.monotonic()
             due = timers(now) if timers is not None else math.inf
             if rx or now >= end:
@@ -116,19 +125,19 @@ class LockstepBus(can.BusABC):
             time.sleep(max(0.0, min(due - now, end - now, IDLE_POLL_S)))
 
     def shutdown(self) -> None:
-        self._deliver = self._timers = None
+        self._serve = self._timers = None
         super().shutdown()
 
 
 class PlantPort(can.BusABC):
     """The plant's end: what the node sends goes to the controller's `LockstepBus`;
-    it reads the controller's frames, handed over one at a time by `SyncPlant`."""
+    it reads the controller's frames (the bus's `tx`), as `SyncPlant.serve` lets it."""
 
     def __init__(self, peer: LockstepBus, **kwargs: object):
         self.peer = peer
         self.channel_id = peer.channel_id
         self.channel_info = f"in-process lockstep bus {peer.channel_id} (plant)"
-        self.inbox: deque[can.Message] = deque()
+        self.inbox = peer.tx
         super().__init__(peer.channel_id, **kwargs)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -148,9 +157,9 @@ class PlantPort(can.BusABC):
 
 
 class SyncPlant:
-    """A lockstep `PlantNode` served by the sends of its `LockstepBus`, in the caller's
-    thread; the interface of `hil_sim.node.PlantThread` that `ssmp sil` uses (`stop`,
-    `join`, `is_alive`, `stats`)."""
+    """A lockstep `PlantNode` served by its `LockstepBus` (at the controller's receives),
+    in the controller's thread; the interface of `hil_sim.node.PlantThread` that
+    `ssmp sil` uses (`stop`, `join`, `is_alive`, `stats`)."""
 
     def __init__(self, node: PlantNode, port: PlantPort):
         if not node.lockstep:
@@ -162,16 +171,16 @@ class SyncPlant:
         self._synced = False
         self._next_tick = self._t0 if node.drives is not None else math.inf
         self._gone = False  # receives kept failing (bus-error faults): the plant is off
-        port.peer.attach(self.deliver, self.timers)
+        port.peer.attach(self.serve, self.timers)
         self.timers(self._t0)  # what the thread's first iteration sends
 
-    def deliver(self, msg: can.Message) -> None:
-        """The controller sent `msg`: the node consumes it (and what a fault injector
-        holds for it) now; a SYNC steps the plant and queues the answer."""
-        if self._gone:
-            return
+    def serve(self) -> None:
+        """The node consumes what the controller sent (and what a fault injector holds
+        for it), in order; a SYNC steps the plant and queues the answer."""
         node, inbox = self.node, self.port.inbox
-        inbox.append(msg)
+        if self._gone:
+            inbox.clear()
+            return
         try:
             while inbox:
                 m = node._recv(0.0)
@@ -200,9 +209,11 @@ class SyncPlant:
         return self.stats is None
 
     def stop(self, timeout_s: float = 2.0) -> NodeStats:
-        """Detach from the bus and close the drives; the node's statistics."""
+        """Serve what the controller sent last, detach from the bus and close the
+        drives; the node's statistics."""
         if self.stats is None:
             node = self.node
+            self.serve()
             self.port.peer.attach(None, None)
             if node.drives is not None:
                 node.drives.close()
@@ -234,8 +245,8 @@ def attach_plant(
     faults=None,
     node_cls: type[PlantNode] = PlantNode,
 ) -> SyncPlant:
-    """A lockstep plant on the other end of `bus`, stepped by its sends; `faults=`
-    (hil_sim.faults specs) wraps the plant's end in a `FaultInjector` as for the
+    """A lockstep plant on the other end of `bus`, served as the controller receives;
+    `faults=` (hil_sim.faults specs) wraps the plant's end in a `FaultInjector` as for the
     threaded plant. `stop()` it when the controller is done."""
     from .faults import with_faults
 
