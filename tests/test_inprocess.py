@@ -139,23 +139,28 @@ def test_in_process_with_faults_is_the_threaded_run(tmp_path, name) -> None:
 
 
 def test_sil_lockstep_on_virtual_runs_in_process_unless_plant_thread(tmp_path, capsys) -> None:
-    """A third node on the channel sees the threaded plant's frames, none of the
-    in-process run's; both runs are the same."""
-    channel = virtual_channel()
-    base = ["sil", "--bus", "virtual", "--channel", channel, "--lockstep", "--duration", "0.4"]
+    """`ssmp sil --lockstep --bus virtual` serves the plant in its thread; with
+    `--plant-thread`, or another node on the channel already (which then sees the
+    frames), the plant runs in a thread on the channel. The same run each way."""
+    base = ["sil", "--bus", "virtual", "--lockstep", "--duration", "0.4"]
     seen = {}
-    for name, extra in (("inprocess", []), ("thread", ["--plant-thread"])):
-        with can.Bus(interface="virtual", channel=channel) as watch:
-            assert main([*base, *extra, "--out", str(tmp_path / name)]) == 0
+    for name in ("inprocess", "plant-thread", "watched"):
+        channel = virtual_channel()
+        extra = ["--plant-thread"] if name == "plant-thread" else []
+        # a third node on the run's channel ("watched"), or on a channel of its own
+        on = channel if name == "watched" else virtual_channel()
+        with can.Bus(interface="virtual", channel=on) as watch:
+            args = [*base, "--channel", channel, *extra, "--out", str(tmp_path / name)]
+            assert main(args) == 0
             n = 0
             while watch.recv(0.0) is not None:
                 n += 1
             seen[name] = n
         out = capsys.readouterr().out
-        assert ("plant: controller_stopped" if name == "inprocess" else "plant: ") in out
-    assert seen["inprocess"] == 0 and seen["thread"] > 1000
-    a, b = (json.loads((tmp_path / n / "summary.json").read_text()) for n in seen)
-    assert (tmp_path / "inprocess" / "timeseries.csv").read_bytes() == (
-        tmp_path / "thread" / "timeseries.csv"
-    ).read_bytes()
-    assert a["final_state"] == b["final_state"] == "STOPPED"
+        assert ("in-process lockstep bus" in out) is (name == "inprocess"), out
+        assert "plant: " in out
+    assert seen["inprocess"] == seen["plant-thread"] == 0 and seen["watched"] > 1000
+    series = {n: (tmp_path / n / "timeseries.csv").read_bytes() for n in seen}
+    assert series["inprocess"] == series["plant-thread"] == series["watched"]
+    for n in seen:
+        assert json.loads((tmp_path / n / "summary.json").read_text())["final_state"] == "STOPPED"

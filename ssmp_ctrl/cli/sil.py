@@ -85,8 +85,14 @@ def cmd_sil(args: argparse.Namespace) -> int:
     cfg = resolve_config(args)
     bus_cfg = _auto(bus_from_args(cfg.bus, args))
     kwargs = resolve(bus_cfg)
-    # lockstep on virtual: one thread, the plant stepped by the controller's sends
-    in_process = args.lockstep and kwargs.get("interface") == "virtual" and not args.plant_thread
+    # lockstep on virtual: one thread, the plant served in the controller's (unless
+    # another node is on the channel already: it would see nothing, and reach nothing)
+    in_process = (
+        args.lockstep
+        and kwargs.get("interface") == "virtual"
+        and not args.plant_thread
+        and not _virtual_channel_in_use(kwargs.get("channel"))
+    )
     sync_bus = None
 
     def open_sync_bus():
@@ -103,6 +109,7 @@ def cmd_sil(args: argparse.Namespace) -> int:
 
             plant = attach_plant(cfg, sync_bus, spec.initial_pose, faults=faults)
             stack.callback(_stop_plant, plant)
+            print(f"plant: in this thread, on the in-process lockstep bus ({sync_bus.channel_id})")
             return
         if kwargs.get("interface") == "virtual":
             if not spec.lockstep:  # two real-time threads share the GIL: switch more often
@@ -131,6 +138,15 @@ def cmd_sil(args: argparse.Namespace) -> int:
         args, cfg, bus_cfg, args.lockstep, start_plant, wrap_bus,
         bus_factory=open_sync_bus if in_process else None,
     )  # fmt: skip
+
+
+def _virtual_channel_in_use(channel) -> bool:
+    """A python-can `virtual` bus of this process is open on `channel` (python-can's
+    registry of its channels)."""
+    from can.interfaces import virtual
+
+    with virtual.channels_lock:
+        return bool(virtual.channels.get(channel))
 
 
 @contextlib.contextmanager
