@@ -81,7 +81,11 @@ def _assert_same_run(a: Path, b: Path, sa: dict, sb: dict, cfg: Config) -> None:
     assert (a / "timeseries.csv").read_bytes() == (b / "timeseries.csv").read_bytes()
     for key in sa.keys() - {"loop", "shutdown"}:
         assert sa[key] == sb[key], key
-    assert _stop_frames(sa) == _stop_frames(sb)
+    stop_a, stop_b = _stop_frames(sa), _stop_frames(sb)
+    if "frames_sent" not in stop_a or "frames_sent" not in stop_b:  # a heartbeat in one
+        stop_a.pop("frames_sent", None)  # run's stop path only: its count is the clock's
+        stop_b.pop("frames_sent", None)
+    assert stop_a == stop_b
     for key in ("cycles", "frames_rejected", "frames_unknown", "lockstep"):
         assert sa["loop"][key] == sb["loop"][key], key
     # what the controller sent, frame for frame, from its first SYNC on (before it, the
