@@ -31,6 +31,7 @@ from ssmp_ctrl.runtime.cycle import ControlCycle
 from ssmp_ctrl.runtime.framelog import FrameLog
 from ssmp_ctrl.runtime.gc_policy import GcDiscipline
 from ssmp_ctrl.runtime.loop import ControlLoop, TxTap
+from ssmp_ctrl.runtime.series import StreamedSeries
 from ssmp_ctrl.runtime.session import make_driver
 
 CYCLE_TARGET_US = 60.0  # issue 14: median cycle on `virtual` (and ≤ 1.5× the floor)
@@ -58,11 +59,16 @@ class CycleRig:
     paced=False: cycles back to back (hot caches; `step(paced=False)`: no deadlines).
     paced=True: `step()` as `run` calls it, i.e. the loop's own sleep + spin to an absolute
     deadline at controller.rate_hz, and its own overrun handling; the sleep is not timed.
-    The drives are enabled through the loop's own ENABLING steps on construction."""
+    The drives are enabled through the loop's own ENABLING steps on construction.
+
+    As `session.run_controller` sets a run up: the loop reads only its IDs
+    (`ControlLoop.filter_bus`, `bus.filter_ids` on by default) and streams the time series
+    to a timeseries.csv (`StreamedSeries`, in `series_dir` or a temporary directory)."""
 
     def __init__(self, kind: str, channel: str, log_dir: Path | None = None, paced: bool = False):
         self.kind, self.paced = kind, paced
         cfg = Config()
+        self._tmp = tempfile.TemporaryDirectory(prefix="ssmp-bench-series-")
         if kind == "virtual":
             kw: dict = {"interface": "virtual", "channel": channel}
         else:
@@ -75,9 +81,15 @@ class CycleRig:
         traj = Circle()
         initial = offset_start(traj)
         self.cycle = ControlCycle(cfg, protocol, self.driver, traj, initial)
-        self.loop = ControlLoop(
-            cfg, self.bus, tap, protocol, self.driver, self.cycle, math.inf, log=self.log
+        self.series = StreamedSeries(
+            Path(self._tmp.name) / "timeseries.csv", cfg.platform, 1.0 / cfg.controller.rate_hz
         )
+        self.loop = ControlLoop(
+            cfg, self.bus, tap, protocol, self.driver, self.cycle, math.inf, log=self.log,
+            series=self.series,
+        )  # fmt: skip
+        if cfg.bus.filter_ids:
+            self.loop.filter_bus()
         self.plant = PlantNode(self.peer, cfg, initial)
         self.phases: list[np.ndarray] = []
         self.slack: list[np.ndarray] = []  # ns after the compute end: frame log, young GC
@@ -139,6 +151,8 @@ class CycleRig:
         self.peer.shutdown()
         if self.log is not None:
             self.log.close()
+        self.series.close()
+        self._tmp.cleanup()
 
     @property
     def total_ns(self) -> np.ndarray:
