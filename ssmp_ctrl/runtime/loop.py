@@ -411,7 +411,7 @@ class ControlLoop:
             if fault is not None:
                 return fault
             if not self.lockstep:  # the feedback as old as it is when the torque goes out
-                fault = self._check_feedback(time.monotonic())
+                fault = self._check_ages(time.monotonic())
                 if fault is not None:
                     return fault
             if phases_ns is not None:
@@ -606,6 +606,28 @@ class ControlLoop:
             message = f"localization lost: last sample {(now - seen) * 1e3:.0f} ms ago"
             return _fault(StopReason.LOCALIZATION_LOST, message)
         self.stats.max_feedback_age_s = max(self.stats.max_feedback_age_s, oldest)
+        return None
+
+    def _check_ages(self, now: float) -> Stop | None:
+        """`_check_feedback` again later in the same cycle, with no frame read since: only
+        the ages can have changed (a wheel's feedback, then the localization's), so only
+        they are checked, in the same order; the oldest wheel age goes to the statistics."""
+        limit = self.cfg.drives.feedback_timeout_s
+        oldest = 0.0
+        for i, w in enumerate(self.driver.wheels):
+            seen = w.received_s
+            if seen is None or now - seen > limit:
+                age = "never" if seen is None else f"{(now - seen) * 1e3:.1f} ms ago"
+                message = f"{self._wheel(i)}: last feedback {age} (limit {limit * 1e3:g} ms)"
+                return _fault(StopReason.FEEDBACK_TIMEOUT, message, i)
+            if now - seen > oldest:
+                oldest = now - seen
+        seen = self.cycle.loc_received_s
+        if seen is not None and now - seen > self.cfg.safety.localization_timeout_s:
+            message = f"localization lost: last sample {(now - seen) * 1e3:.0f} ms ago"
+            return _fault(StopReason.LOCALIZATION_LOST, message)
+        if oldest > self.stats.max_feedback_age_s:
+            self.stats.max_feedback_age_s = oldest
         return None
 
     def _check_following(self, out, t: float) -> Stop | None:
