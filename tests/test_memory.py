@@ -92,9 +92,11 @@ def small_chunks(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_streamed_series_is_the_in_memory_one(tmp_path: Path, small_chunks: None, n: int) -> None:
     rows = _rows(n, seed=n)
     ts, streamed = TimeSeries(P.r), StreamedSeries(tmp_path / "timeseries.csv", P, DT)
-    for row in rows:
+    for i, row in enumerate(rows):
         ts.append(*row)
         streamed.append(*row)
+        if i % 3:  # the loop calls `slack` every cycle; without it, rows wait (bounded)
+            streamed.slack()
     assert len(streamed) == len(ts) == n
     got, want = streamed.summary(), summarize(ts, P, DT)
     assert got.keys() == want.keys() and got["cycles"] == n
@@ -111,19 +113,28 @@ def test_streamed_series_is_the_in_memory_one(tmp_path: Path, small_chunks: None
         assert streamed.stride > 1
 
 
-def test_rows_reach_the_file_as_the_run_goes(tmp_path: Path, small_chunks: None) -> None:
-    """Each row goes into the file's buffer as it comes: on disk, all but at most one
-    buffer's worth (8 KiB) of them, whatever the run's length."""
+@pytest.mark.parametrize("slack", [True, False])
+def test_rows_reach_the_file_as_the_run_goes(
+    tmp_path: Path, small_chunks: None, slack: bool
+) -> None:
+    """With `slack` after each row (as the loop calls it) each row goes into the file's
+    buffer in that cycle: on disk, all but at most one buffer's worth (8 KiB) of them,
+    whatever the run's length. Without `slack` calls, at most 2 · CHUNK_ROWS rows more
+    wait unformatted."""
     path = tmp_path / "timeseries.csv"
     streamed = StreamedSeries(path, P, DT)
     for row in _rows(3000):
         streamed.append(*row)
+        if slack:
+            streamed.slack()
     on_disk = path.stat().st_size
     streamed.close()
     whole = path.stat().st_size
+    lines = path.read_text().splitlines()
+    assert len(lines) == 1 + 3000
+    waiting = 0 if slack else sum(len(x) + 1 for x in lines[-2 * series_module.CHUNK_ROWS :])
     assert whole > 100 * io.DEFAULT_BUFFER_SIZE
-    assert whole - io.DEFAULT_BUFFER_SIZE <= on_disk < whole
-    assert len(path.read_text().splitlines()) == 1 + 3000
+    assert whole - io.DEFAULT_BUFFER_SIZE - waiting <= on_disk < whole
 
 
 def test_a_non_finite_row_makes_the_figures_none(tmp_path: Path, small_chunks: None) -> None:

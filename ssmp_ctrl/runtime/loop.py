@@ -669,7 +669,8 @@ class ControlLoop:
 
     def _end_cycle(self, start: float, paced: bool = True, stamps: list[int] | None = None) -> None:
         """SYNC, heartbeat, statistics, next deadline; then, in the slack, the frame log's
-        formatting and the young GC generations (`stamps`: the end of the compute time).
+        and the streamed time series' formatting and the young GC generations (`stamps`:
+        the end of the compute time).
 
         The SYNC carries the cycle index on the deadline grid (skipped deadlines count),
         so a log says which instant each cycle computed for, in either mode."""
@@ -682,6 +683,9 @@ class ControlLoop:
             stamps.append(time.perf_counter_ns())
         if self.log is not None:
             self.log.write_cycle(end)  # in the slack: after the compute time is taken
+        series_slack = getattr(self.series, "slack", None)  # StreamedSeries: format the row
+        if series_slack is not None:
+            series_slack()
         self.gc.slack()
         self.stats.cycles += 1
         self.stats.frames_out = self.tap.sent

@@ -1,8 +1,10 @@
 """A run's time series on disk as it goes: bounded memory for runs of any length.
 
-`StreamedSeries` takes the loop's rows (`append`, as `TimeSeries` does) and formats each
-into timeseries.csv's buffer as it comes: the same small cost every cycle, where writing
-4096 rows at once stalled the loop for 65–100 ms. It feeds them `CHUNK_ROWS` at a time to
+`StreamedSeries` takes the loop's rows (`append`, as `TimeSeries` does) into a flat array
+of doubles during the cycle (~1 µs), and formats them into timeseries.csv's buffer in the
+slack after the cycle (`slack`, called by the loop after its compute time is taken, as the
+frame log is written): the same small cost every cycle, where writing 4096 rows at once
+stalled the loop for 65–100 ms. It feeds them `CHUNK_ROWS` at a time to
 `RunningFigures` (the summary, incrementally) and keeps a decimated copy of at most
 `KEPT_ROWS` rows for the figures: every `stride`-th row, the stride doubling (and every
 other kept row dropped) whenever the copy is full, so it stays uniform in time.
@@ -40,7 +42,8 @@ class StreamedSeries:
         self._fh = path.open("w", newline="")
         self._csv = csv.writer(self._fh)
         self._csv.writerow(COLUMNS)
-        self._n = 0  # rows written to the file
+        self._n = 0  # rows appended (the file has them once `slack` or `flush` ran)
+        self._formatted = 0  # rows of `_chunk` formatted into the file's buffer
         self._kept = np.empty((KEPT_ROWS, len(COLUMNS)))
         self._n_kept = 0
         self.stride = 1
@@ -49,21 +52,33 @@ class StreamedSeries:
         return self._n
 
     def append(self, t: float, m: Measurement, out: ControlOutput) -> None:
-        """One row: formatted into the file's buffer now (~20 µs, the same every cycle, and
-        written out by the buffer 8 KiB at a time), and into the summary and the figures'
-        series `CHUNK_ROWS` at a time (vectorized: ~0.1 ms per chunk)."""
-        row = self._chunk.row(t, m, out)
-        self._csv.writerow(row)
+        """One row, into the chunk's array of doubles (the cycle's only cost); `slack`
+        formats it. Without `slack` calls the chunk is formatted once `2 · CHUNK_ROWS`
+        rows wait, so memory stays bounded whoever appends."""
+        self._chunk.data.extend(self._chunk.row(t, m, out))
         self._n += 1
-        self._chunk.data.extend(row)
-        if len(self._chunk) >= CHUNK_ROWS:
+        if len(self._chunk) >= 2 * CHUNK_ROWS:
+            self.slack()
+
+    def slack(self) -> None:
+        """The work after the cycle: the rows appended since the last call formatted into
+        the file's buffer (~20 µs a row; written out by the buffer 8 KiB at a time), and a
+        full chunk into the summary and the figures' series (vectorized: ~0.1 ms a chunk)."""
+        data, k, n = self._chunk.data, len(COLUMNS), len(self._chunk)
+        if self._formatted < n:
+            write = self._csv.writerow
+            for i in range(self._formatted * k, n * k, k):
+                write(data[i : i + k])
+            self._formatted = n
+        if n >= CHUNK_ROWS:
             self._add_chunk()
 
     def flush(self) -> None:
-        """Hand the rows held so far to the summary and put the file's buffer on disk (the
-        loop calls nothing else; `close` flushes too)."""
+        """Format the rows waiting, hand them to the summary and put the file's buffer on
+        disk (the loop calls nothing else; `close` flushes too)."""
         if self._fh.closed:
             return
+        self.slack()
         self._add_chunk()
         self._fh.flush()
 
@@ -74,6 +89,7 @@ class StreamedSeries:
         self.figures.add(block)
         self._keep(block, self._n - len(block))
         self._chunk = TimeSeries(self.wheel_radius_m)
+        self._formatted = 0
 
     def _keep(self, block: np.ndarray, first: int) -> None:
         """Keep the rows of `block` (rows first…) whose index is a multiple of the stride."""
