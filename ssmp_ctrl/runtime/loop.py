@@ -241,6 +241,12 @@ class ControlLoop:
             protocol.sync.frame_id,
             protocol.heartbeat.frame_id,
         }
+        # SYNC and heartbeat: one message each, its payload replaced at each send (TxTap,
+        # python-can's send and the frame log copy what they keep, as with the drivers')
+        self._sync_msg = protocol.encode_sync(0)
+        self._encode_sync = protocol.sync.encode_values
+        self._heartbeat_msg = protocol.encode_heartbeat(ControllerState.INIT, 0)
+        self._encode_heartbeat = protocol.heartbeat.encode_values
         self._stop_request: tuple[StopReason, str] | None = None
         self._heartbeat_counter = 0
         self._heartbeat_due = 0  # cycles until the next periodic heartbeat
@@ -674,7 +680,9 @@ class ControlLoop:
 
         The SYNC carries the cycle index on the deadline grid (skipped deadlines count),
         so a log says which instant each cycle computed for, in either mode."""
-        self.tap.send(self.protocol.encode_sync(self._k))
+        sync = self._sync_msg
+        sync.data = self._encode_sync(self._k & 0xFFFF)
+        self.tap.send(sync)
         self._heartbeat_due -= 1
         if self._heartbeat_due <= 0:
             self._heartbeat()
@@ -707,7 +715,9 @@ class ControlLoop:
 
     def _heartbeat(self, reason: StopReason = StopReason.NONE) -> None:
         self._heartbeat_due = max(1, round(self.cfg.controller.rate_hz / HEARTBEAT_HZ))
-        self.tap.send(self.protocol.encode_heartbeat(self.state, self._heartbeat_counter, reason))
+        msg = self._heartbeat_msg  # as `SsmpProtocol.encode_heartbeat` builds it
+        msg.data = self._encode_heartbeat(self.state, self._heartbeat_counter & 0xF, reason)
+        self.tap.send(msg)
         self._heartbeat_counter = (self._heartbeat_counter + 1) & 0xF
 
     def _set_state(self, state: ControllerState, reason: StopReason = StopReason.NONE) -> None:
