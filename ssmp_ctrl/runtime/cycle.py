@@ -20,6 +20,7 @@ from ssmp_ctrl.core.laws import make_controller
 from ssmp_ctrl.core.model import side_torques
 from ssmp_ctrl.core.trajectory import Trajectory, anchored
 from ssmp_ctrl.params import Config
+from ssmp_ctrl.protocol.codec import CodecError
 from ssmp_ctrl.protocol.frames import EStop, FrameError, LocPose, LocVelocity, SimStep, SsmpProtocol
 
 ANCHORS = ("world", "robot")  # where a run's trajectory is placed (ControlCycle)
@@ -89,14 +90,38 @@ class ControlCycle:
         self.max_pose_jump_m = cfg.safety.max_pose_jump_m
         self.max_heading_jump_rad = cfg.safety.max_heading_jump_rad
         self.sim_step = -1  # lockstep: the last SSMP_Sync cycle the plant finished answering
-        self._pose: LocPose | None = None
-        self._velocity: LocVelocity | None = None
+        # the halves of a localization sample: (x, y, phi, counter), (v, v_lat, omega, counter)
+        self._pose: tuple | None = None
+        self._velocity: tuple | None = None
+        # received ID → its reader, one look-up per frame: the driver's IDs straight to
+        # `driver.handle`, LocPose and LocVelocity straight to their compiled decoders;
+        # every other frame (and any frame while the driver reads all IDs) `_read_any`
+        self._readers: dict[int, Callable[[can.Message, float], None]] = {}
+        ids = driver.read_ids()
+        if ids is not None:
+            self._readers = dict.fromkeys(ids, self._read_drive)
+            for codec, reader in (
+                (protocol.loc_pose, self._read_pose),
+                (protocol.loc_velocity, self._read_velocity),
+            ):
+                if codec.frame_id not in ids:
+                    self._readers[codec.frame_id] = reader
+        self._decode_pose = protocol.loc_pose.compiled.decode
+        self._decode_velocity = protocol.loc_velocity.compiled.decode
         self._fresh_loc: Localization | None = None
         self._last_tau = (0.0, 0.0, 0.0, 0.0)
 
     def read(self, msg: can.Message, now_s: float) -> None:
         """Take one received frame."""
         self.read_s = now_s
+        reader = self._readers.get(msg.arbitration_id)
+        if reader is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            self._read_any(msg, now_s)
+        else:
+            reader(msg, now_s)
+
+    def _read_drive(self, msg: can.Message, now_s: float) -> None:
+        """One of the driver's IDs (`MotorDriver.read_ids`)."""
         rejected = self.driver.rejected
         if self.driver.handle(msg, now_s):
             if self.driver.rejected == rejected:
@@ -104,6 +129,36 @@ class ControlCycle:
             else:
                 self.counts.rejected += 1
             return
+        self._read_any(msg, now_s, driver_asked=True)
+
+    def _read_pose(self, msg: can.Message, now_s: float) -> None:
+        try:
+            self._pose = self._decode_pose(msg.data)
+        except CodecError:
+            self.counts.rejected += 1
+            return
+        self.counts.accepted += 1
+        self._pair(now_s)
+
+    def _read_velocity(self, msg: can.Message, now_s: float) -> None:
+        try:
+            self._velocity = self._decode_velocity(msg.data)
+        except CodecError:
+            self.counts.rejected += 1
+            return
+        self.counts.accepted += 1
+        self._pair(now_s)
+
+    def _read_any(self, msg: can.Message, now_s: float, driver_asked: bool = False) -> None:
+        """Any frame: the driver's if it takes it, else the protocol's meaning of it."""
+        if not driver_asked:
+            rejected = self.driver.rejected
+            if self.driver.handle(msg, now_s):
+                if self.driver.rejected == rejected:
+                    self.counts.accepted += 1
+                else:
+                    self.counts.rejected += 1
+                return
         try:
             frame = self.protocol.decode(msg)
         except FrameError:
@@ -114,17 +169,23 @@ class ControlCycle:
             return
         self.counts.accepted += 1
         if isinstance(frame, LocPose):
-            self._pose = frame
+            self._pose = (frame.x_m, frame.y_m, frame.phi_rad, frame.counter)
         elif isinstance(frame, LocVelocity):
-            self._velocity = frame
+            self._velocity = (frame.v_mps, frame.v_lat_mps, frame.omega_rad_s, frame.counter)
         elif isinstance(frame, SimStep):
             self.sim_step = frame.cycle
+            return
         elif isinstance(frame, EStop) and frame.active:
             self.estop_active = True  # latched: nothing here clears it
+        self._pair(now_s)
+
+    def _pair(self, now_s: float) -> None:
+        """A localization sample once both halves of one counter are in."""
         p, v = self._pose, self._velocity
-        if p is not None and v is not None and p.counter == v.counter:
+        if p is not None and v is not None and p[3] == v[3]:
             self._pose = self._velocity = None
-            if (self.loc_received or self._asserted) and self._implausible(p):
+            x, y, phi, counter = p
+            if (self.loc_received or self._asserted) and self._implausible(x, y, phi):
                 # LocPose has no checksum: a flipped bit jumps. The frame that completed
                 # the pair, counted as accepted above, is a rejected one (each frame once)
                 self.counts.accepted -= 1
@@ -132,20 +193,18 @@ class ControlCycle:
                 self.loc_bad_in_row += 1
                 return
             self.loc_bad_in_row = 0
-            self.loc_stale_in_row = (
-                self.loc_stale_in_row + 1 if p.counter == self.loc_counter else 0
-            )
-            self._fresh_loc = Localization(p.x_m, p.y_m, p.phi_rad, v.v_lat_mps)
+            self.loc_stale_in_row = self.loc_stale_in_row + 1 if counter == self.loc_counter else 0
+            self._fresh_loc = Localization(x, y, phi, v[1])
             self.estimator.locate(self._fresh_loc)
             self.loc_received += 1
-            self.loc_counter = p.counter
+            self.loc_counter = counter
             self.loc_received_s = now_s
 
-    def _implausible(self, p: LocPose) -> bool:
+    def _implausible(self, x_m: float, y_m: float, phi_rad: float) -> bool:
         """A pose sample too far from the estimate (the last sample, dead-reckoned)."""
         est = self.estimator
-        jump_m = math.hypot(p.x_m - est.x, p.y_m - est.y)
-        turn_rad = abs(wrap_angle(p.phi_rad - est.phi))
+        jump_m = math.hypot(x_m - est.x, y_m - est.y)
+        turn_rad = abs(wrap_angle(phi_rad - est.phi))
         return jump_m > self.max_pose_jump_m or turn_rad > self.max_heading_jump_rad
 
     def update(self, t: float, dt: float) -> tuple[Measurement, ControlOutput]:
