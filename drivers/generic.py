@@ -87,6 +87,10 @@ class GenericDriver(MotorDriver):
         self._encode = [c.encode_values for c in protocol.torque]
         self._state_names = {int(s): s.name for s in DriveState}
         self._wrap = protocol.encoder_modulo
+        self._half_wrap = self._wrap // 2
+        # the drive state and fault code `wheels[i]`'s enabled/state/fault were set from
+        self._shown_state: list[int | None] = [None] * 4
+        self._shown_code: list[int | None] = [None] * 4
 
     def handle(self, msg: can.Message, now_s: float) -> bool:
         entry = self._feedback.get(msg.arbitration_id)
@@ -119,19 +123,22 @@ class GenericDriver(MotorDriver):
         w = self.wheels[wheel]
         last = self._last_count[wheel]
         if last is not None:
-            wrap = self._wrap
-            delta = (count - last + wrap // 2) % wrap - wrap // 2
+            half = self._half_wrap
+            delta = (count - last + half) % self._wrap - half
             w.angle_rad += delta * self.rad_per_count
         else:
             w.angle_rad = count * self.rad_per_count
         self._last_count[wheel] = count
         w.speed_rad_s = speed_rad_s
         w.torque_Nm = torque_Nm
-        w.enabled = drive_state == DriveState.ENABLED
-        w.state = self._state_names.get(drive_state) or f"state {drive_state}"
-        in_fault = drive_state == DriveState.FAULT
-        w.fault = f"drive reports FAULT ({_fault_name(fault_code)})" if in_fault else None
-        self._fault_code[wheel] = fault_code if in_fault else DriveFault.NONE
+        if drive_state != self._shown_state[wheel] or fault_code != self._shown_code[wheel]:
+            # the state's words only when state or fault code change (only here are they set)
+            self._shown_state[wheel], self._shown_code[wheel] = drive_state, fault_code
+            w.enabled = drive_state == DriveState.ENABLED
+            w.state = self._state_names.get(drive_state) or f"state {drive_state}"
+            in_fault = drive_state == DriveState.FAULT
+            w.fault = f"drive reports FAULT ({_fault_name(fault_code)})" if in_fault else None
+            self._fault_code[wheel] = fault_code if in_fault else DriveFault.NONE
         w.received_s = now_s
         w.stale_in_row = w.stale_in_row + 1 if counter == w.counter else 0
         w.bad_in_row = 0
