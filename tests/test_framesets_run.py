@@ -357,7 +357,7 @@ def one_khz(tmp_path_factory):
         stdout = {}
         for name, proc in (("packed", p1), ("fd", p2)):
             so, err = proc.communicate(timeout=300)
-            assert proc.returncode == 0, err
+            assert proc.returncode == 0, f"{name} over udp: {err}{so[-2000:]}"  # FAULT: why
             stdout[name] = so
     return {**out, **{f"udp-{k}": v for k, v in udp.items()}, "stdout": stdout}
 
