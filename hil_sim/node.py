@@ -555,13 +555,31 @@ def serve(
 ) -> NodeStats:
     """Run a `PlantNode` on `bus` (the caller owns and shuts down the bus).
 
-    Ctrl-C ends it like the stop event (exit_reason "interrupted")."""
+    Ctrl-C and SIGTERM end it like the stop event (exit_reason "interrupted"). In the
+    main thread their handlers only set that event: an exception raised from a signal
+    handler is lost when it lands in a finalizer that a garbage collection runs (the
+    collections in the loop's slack run many), and the plant then served on for ever."""
     node = PlantNode(bus, cfg, initial_pose, lockstep)
+    signalled = threading.Event()
+    stop = stop_event if stop_event is not None else threading.Event()
+    old: dict[int, Any] = {}
+
+    def on_signal(*_: object) -> None:
+        signalled.set()
+        stop.set()
+
+    if threading.current_thread() is threading.main_thread():
+        old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        return node.run(stop_event, idle_timeout_s, start_timeout_s, grace_s, own_process=True)
-    except KeyboardInterrupt:
+        node.run(stop, idle_timeout_s, start_timeout_s, grace_s, own_process=True)
+    except KeyboardInterrupt:  # before the handlers were in place
+        signalled.set()
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    if signalled.is_set():
         node.stats.exit_reason = EXIT_INTERRUPTED
-        return node.stats
+    return node.stats
 
 
 class PlantThread:

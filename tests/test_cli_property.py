@@ -187,10 +187,15 @@ def _run(argv: list[str], budget_s: int) -> tuple[int, str, str, bool]:
     plant = argv[0] == "plant"
 
     def alarm(*_):
-        raise KeyboardInterrupt("serve time over") if plant else Hang()
+        if plant:  # Ctrl-C, as a user stops `ssmp plant`: its handler sets a flag
+            os.kill(os.getpid(), signal.SIGINT)
+        else:
+            raise Hang()
 
     old = signal.signal(signal.SIGALRM, alarm)
-    signal.alarm(budget_s)
+    # again every 5 s, should one be lost (an exception raised from a handler is, when it
+    # lands in a finalizer run by a garbage collection: a plant case once served on)
+    signal.setitimer(signal.ITIMER_REAL, budget_s, 5.0)
     out, err = io.StringIO(), io.StringIO()
     timed_out = False
     try:
@@ -205,7 +210,7 @@ def _run(argv: list[str], budget_s: int) -> tuple[int, str, str, bool]:
                 err.write(traceback.format_exc())
                 code = -2
     finally:
-        signal.alarm(0)
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
         signal.signal(signal.SIGALRM, old)
     return code, out.getvalue(), err.getvalue(), timed_out
 
