@@ -32,7 +32,7 @@ test: $(VENV)/.installed $(VENV)/third-party/.canopen
 	$(PY) -m ruff format --check .
 	$(PY) -m pytest
 
-# The unit tests only (no buses, processes, real time or long runs): seconds.
+# The tests not marked slow (no buses across processes, real time or long runs): ~6 min here.
 test-fast: $(VENV)/.installed
 	$(PY) -m pytest -m "not slow"
 
