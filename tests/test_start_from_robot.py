@@ -117,16 +117,16 @@ def test_an_asserted_initial_pose_is_checked_against_the_first_sample() -> None:
 
 
 # --- against the SIL plant, lockstep (deterministic) ------------------------------------
-def _robot_run(tmp_path, cfg: Config, anchor: str, duration_s: float = 3.0):
+def _robot_run(tmp_path, cfg: Config, anchor: str, duration_s: float = 3.0, lockstep=True):
     """The plant started first at ROBOT with its frames on the bus, then the controller
     with no start pose of its own (as `ssmp run`)."""
     channel = virtual_channel()
     bus = can.Bus(interface="virtual", channel=channel)
     plant_bus = can.Bus(interface="virtual", channel=channel)
-    plant = start_plant_thread(cfg, plant_bus, ROBOT, True, idle_timeout_s=None)
+    plant = start_plant_thread(cfg, plant_bus, ROBOT, lockstep, idle_timeout_s=None)
     try:
         time.sleep(0.3)  # announcing feedback on the bus before the controller starts
-        spec = RunSpec("circle", None, duration_s, None, True, anchor)
+        spec = RunSpec("circle", None, duration_s, None, lockstep, anchor)
         result, summary = run_controller(
             cfg, bus, make_trajectory("circle"), spec, tmp_path, log_channel=channel
         )
@@ -243,19 +243,6 @@ def test_a_backlog_queued_before_the_first_cycle_never_faults_the_run(tmp_path, 
     monkeypatch.setattr(gc_policy.GcDiscipline, "start", slow_start)
     # watchdogs that a loaded machine's scheduling gaps do not trip, all far below 0.8 s
     cfg = Config(drives=Drives(feedback_timeout_s=0.2), sil=Sil(command_timeout_s=0.3))
-    channel = virtual_channel()
-    bus = can.Bus(interface="virtual", channel=channel)
-    plant_bus = can.Bus(interface="virtual", channel=channel)
-    plant = start_plant_thread(cfg, plant_bus, ROBOT, False, idle_timeout_s=None)
-    try:
-        time.sleep(0.3)
-        spec = RunSpec("circle", None, 1.0, None, False, "robot")
-        _, summary = run_controller(
-            cfg, bus, make_trajectory("circle"), spec, tmp_path, log_channel=channel
-        )
-    finally:
-        plant.stop()
-        bus.shutdown()
-        plant_bus.shutdown()
+    _, summary = _robot_run(tmp_path, cfg, "robot", duration_s=1.0, lockstep=False)
     assert summary["loop"]["frames_in"] > 4000  # the backlog was read (and logged)
     assert summary["stop_reason"] not in ("LOCALIZATION_LOST", "FEEDBACK_TIMEOUT")
