@@ -52,11 +52,13 @@ from ssmp_ctrl.core.kinematic import wrap_angle
 from ssmp_ctrl.core.model import side_torques
 from ssmp_ctrl.errors import ConfigError
 from ssmp_ctrl.params import DRIVERS, Config
+from ssmp_ctrl.protocol.codec import CodecError
 from ssmp_ctrl.protocol.frames import (
     ControllerState,
     DriveFault,
     DriveState,
     EStop,
+    FeedbackRow,
     Frame,
     FrameError,
     Heartbeat,
@@ -65,7 +67,6 @@ from ssmp_ctrl.protocol.frames import (
     Sync,
     TorqueCommand,
     TorqueCommands,
-    WheelFeedback,
     protocol_for,
 )
 from ssmp_ctrl.protocol.framesets import STATUS_EVERY
@@ -198,10 +199,17 @@ class PlantNode:
         self._lock = threading.Lock()
         self._gc: GcDiscipline | None = None  # `run(own_process=True)` in real time
         self.drives = make_emulation(self)
+        # the generic drives' torque command frames: ID → (compiled decode, wheels)
+        self._commands = (
+            {c.frame_id: (c.compiled.decode, c.wheels) for c in self.protocol.torque}
+            if self.drives is None
+            else {}
+        )
 
     # --- physics and frames ---------------------------------------------------------------
-    def handle(self, msg: can.Message) -> Frame | DriveFrame | None:
-        """Consume one received frame; returns it decoded if the plant used it."""
+    def handle(self, msg: can.Message) -> Frame | DriveFrame | tuple | None:
+        """Consume one received frame; returns it decoded if the plant used it (a torque
+        command of the generic drives: its values, as `_command` returns them)."""
         st = self.stats
         st.frames_in += 1
         if self.drives is not None:
@@ -210,6 +218,12 @@ class PlantNode:
             if used is not None:
                 st.syncs += used.step
                 return used
+        else:
+            entry = self._commands.get(msg.arbitration_id)
+            if entry is not None and not (
+                msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame
+            ):
+                return self._command(msg.data, *entry)
         try:
             frame = self.protocol.decode(msg)
         except FrameError:
@@ -217,17 +231,8 @@ class PlantNode:
             return None
         with self._lock:
             if isinstance(frame, _TORQUE_FRAMES):
-                if self.drives is not None:
-                    st.ignored += 1  # these drives do not speak dbc/ssmp.dbc
-                    return None
-                st.torque_cmds += 1
-                cmds = frame.commands if isinstance(frame, TorqueCommands) else (frame,)
-                for cmd in cmds:
-                    motor = self.motors[cmd.wheel]
-                    if self.estop_active:
-                        motor.disable()
-                    else:
-                        motor.command(cmd.torque_Nm, cmd.enable)
+                st.ignored += 1  # emulated drives do not speak dbc/ssmp.dbc
+                return None
             elif isinstance(frame, Sync):
                 st.syncs += 1
             elif isinstance(frame, Heartbeat):
@@ -244,6 +249,26 @@ class PlantNode:
                 st.ignored += 1  # foreign ID (None), or feedback/localization echoes
                 return None
         return frame
+
+    def _command(self, data: bytearray, decode, wheels: tuple[int, ...]) -> tuple | None:
+        """A torque command frame of the generic drives, decoded straight from its compiled
+        codec (one per frame: the hot path): each of its `wheels`' motors commanded. The
+        values in the codec's order (the wheels' torques, their enables, the counter), or
+        None for a frame failing its DLC or checksum check."""
+        try:
+            v = decode(data)
+        except CodecError:
+            self.stats.rejected += 1
+            return None
+        n, motors = len(wheels), self.motors
+        with self._lock:
+            self.stats.torque_cmds += 1
+            for j, wheel in enumerate(wheels):
+                if self.estop_active:
+                    motors[wheel].disable()
+                else:
+                    motors[wheel].command(v[j], bool(v[n + j]))
+        return v
 
     def step(self) -> None:
         """Advance the drives and the platform by one control period."""
@@ -273,28 +298,17 @@ class PlantNode:
             else:
                 self.motors[wheel].clear_fault()
 
-    def feedback(
+    def _feedback_row(
         self,
         wheel: int,
         counter: int,
-        kinematics: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
-    ) -> WheelFeedback:
-        """The SSMP_Feedback content of `wheel` for the current state (`kinematics`: its
-        wheel angles and speeds, if the caller has them already)."""
+        angles: tuple[float, ...],
+        speeds: tuple[float, ...],
+    ) -> FeedbackRow:
+        """The SSMP_Feedback content of `wheel`, given the wheels' angles and speeds."""
         m = self.motors[wheel]
-        cpr = m.params.counts_per_rev
-        if kinematics is None:
-            kinematics = (self.state.wheel_angles(), self.state.wheel_speeds(self.cfg.platform.b))
-        angles, speeds = kinematics
-        return WheelFeedback(
-            wheel,
-            encoder_count(angles[wheel], cpr, self.protocol.encoder_modulo),
-            speeds[wheel],
-            m.torque_Nm,
-            int(m.state),
-            int(m.fault),
-            counter & 0xF,
-        )
+        count = encoder_count(angles[wheel], m.params.counts_per_rev, self.protocol.encoder_modulo)
+        return (count, speeds[wheel], m.torque_Nm, int(m.state), int(m.fault), counter & 0xF)
 
     def localization(self, counter: int) -> tuple[LocPose, LocVelocity]:
         """SSMP_LocPose and SSMP_LocVelocity for the current state."""
@@ -310,16 +324,16 @@ class PlantNode:
             counters = tuple(self._fb_counters)  # type: ignore[assignment]
             self._fb_counters = [(c + 1) & 0xF for c in self._fb_counters]
         with self._lock:
-            s = self.state
-            kinematics = (s.wheel_angles(), s.wheel_speeds(self.cfg.platform.b))
-            fbs = [self.feedback(w, counters[w], kinematics) for w in range(4)]
+            s, row = self.state, self._feedback_row
+            angles, speeds = s.wheel_angles(), s.wheel_speeds(self.cfg.platform.b)
+            rows = [row(w, counters[w], angles, speeds) for w in range(4)]
             status = False
             if self.protocol.status:  # packed: every STATUS_EVERY-th, or on a new fault code
-                codes = tuple(fb.fault_code for fb in fbs)
+                codes = tuple(r[4] for r in rows)
                 status = self._fb_sent % STATUS_EVERY == 0 or codes != self._status_codes
                 self._status_codes = codes
                 self._fb_sent += 1
-            msgs = self.protocol.encode_feedbacks(fbs, status, self._status_counter)
+            msgs = self.protocol.encode_feedback_rows(rows, status, self._status_counter)
             self._status_counter = (self._status_counter + status) & 0xF
         self._send(msgs)
 

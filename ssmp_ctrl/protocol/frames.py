@@ -31,6 +31,7 @@ from ssmp_ctrl.protocol.framesets import LAYOUTS, SHARED, frame_ids, messages_of
 WHEELS = 4
 FEEDBACK_FIELDS = ("EncoderCount", "WheelSpeed", "TorqueMeasured", "DriveState", "FaultCode")
 STATUS_FIELDS = ("TorqueMeasured", "FaultCode")  # packed: SSMP_PackedStatus, per wheel
+FEEDBACK_ROW = (*FEEDBACK_FIELDS, "Counter")  # a `FeedbackRow`; SSMP_Feedback's signal order
 REQUIRED_MESSAGES = (
     *(f"SSMP_TorqueCmd_W{i}" for i in range(1, 5)),
     *(f"SSMP_Feedback_W{i}" for i in range(1, 5)),
@@ -104,6 +105,16 @@ class WheelFeedback:
     drive_state: int  # DriveStateTable
     fault_code: int  # FaultCodeTable
     counter: int
+
+
+FeedbackRow = tuple[int, float, float, int, int, int]
+"""One wheel's feedback as plain values, `FEEDBACK_ROW` order: a `WheelFeedback` without
+its wheel (encoder count, rad/s, N·m, DriveStateTable, FaultCodeTable, counter)."""
+
+
+def _feedback_row(fb: WheelFeedback) -> FeedbackRow:
+    return (fb.encoder_count, fb.speed_rad_s, fb.torque_Nm, fb.drive_state, fb.fault_code,
+            fb.counter)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -282,9 +293,7 @@ class SsmpProtocol:
             return lambda enc, spd, tq, st, fc, ctr: WheelFeedback(w, enc, spd, tq, st, fc, ctr)
 
         torque_order = ("Torque", "Enable", "Counter")
-        feedback_order = (
-            "EncoderCount", "WheelSpeed", "TorqueMeasured", "DriveState", "FaultCode", "Counter",
-        )  # fmt: skip
+        feedback_order = FEEDBACK_ROW
         self.status: list[_Codec] = []
         try:
             if frame_set != "classic":
@@ -370,6 +379,7 @@ class SsmpProtocol:
         fast = layout.status != ()  # packed: torque and fault code in the status frame
         fields = ("EncoderCount", "WheelSpeed", "DriveState") if fast else FEEDBACK_FIELDS
         self.feedback_fields = fields
+        self._row_at = tuple(FEEDBACK_ROW.index(f) for f in fields)
 
         def drive_feedback(wheels: tuple[int, ...]) -> Callable[..., Frame]:
             k = len(fields)
@@ -441,17 +451,12 @@ class SsmpProtocol:
     def encode_feedback(self, fb: WheelFeedback) -> can.Message:
         self._classic_only("encode_feedback")
         codec = self.feedback[fb.wheel]
-        return self._message(
-            codec,
-            codec.encode_values(
-                fb.encoder_count % self.encoder_modulo,
-                fb.speed_rad_s,
-                fb.torque_Nm,
-                fb.drive_state,
-                fb.fault_code,
-                fb.counter & 0xF,
-            ),
-        )
+        return self._message(codec, codec.encode_values(*self._row(_feedback_row(fb))))
+
+    def _row(self, row: FeedbackRow) -> FeedbackRow:
+        """`row` as the codecs take it: the count wrapped, the counter in 4 bits."""
+        enc, speed, torque, state, code, counter = row
+        return (enc % self.encoder_modulo, speed, torque, state, code, counter & 0xF)
 
     def encode_loc(self, pose: LocPose, vel: LocVelocity) -> tuple[can.Message, can.Message]:
         p, v = self.loc_pose, self.loc_velocity
@@ -493,25 +498,30 @@ class SsmpProtocol:
         fd one per drive; packed one per drive, after the drives' status frames when
         `status` (with `status_counter`). A multi-wheel frame's Counter is its first
         wheel's."""
+        return self.encode_feedback_rows([_feedback_row(fb) for fb in fbs], status, status_counter)
+
+    def encode_feedback_rows(
+        self, rows: Sequence[FeedbackRow], status: bool = False, status_counter: int = 0
+    ) -> list[can.Message]:
+        """`encode_feedbacks` of the four wheels' `FeedbackRow`s: the same frames, with
+        no `WheelFeedback` built (the SIL plant's hot path)."""
         if self.frame_set == "classic":
-            return [self.encode_feedback(fb) for fb in fbs]
+            return [
+                c.message_of(c.encode_values(*self._row(row)))
+                for c, row in zip(self.feedback, rows, strict=True)
+            ]
         out = []
         if status:
             for c in self.status:
-                values = [v for w in c.wheels for v in (fbs[w].torque_Nm, fbs[w].fault_code)]
+                values = [v for w in c.wheels for v in (rows[w][2], rows[w][4])]
                 out.append(c.message_of(c.encode_values(*values, status_counter & 0xF)))
-        wrap = self.encoder_modulo
+        at = self._row_at
         for c in self.feedback:
             values = []
             for w in c.wheels:
-                fb = fbs[w]
-                x = {
-                    "EncoderCount": fb.encoder_count % wrap, "WheelSpeed": fb.speed_rad_s,
-                    "TorqueMeasured": fb.torque_Nm, "DriveState": fb.drive_state,
-                    "FaultCode": fb.fault_code,
-                }  # fmt: skip
-                values += [x[f] for f in self.feedback_fields]
-            out.append(c.message_of(c.encode_values(*values, fbs[c.wheels[0]].counter & 0xF)))
+                row = self._row(rows[w])
+                values += [row[i] for i in at]
+            out.append(c.message_of(c.encode_values(*values, rows[c.wheels[0]][5] & 0xF)))
         return out
 
     # --- decoder --------------------------------------------------------------------------
