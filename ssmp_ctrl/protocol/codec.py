@@ -8,9 +8,11 @@ Encoding clamps each signal to its DBC range in physical units (as cantools'
 wheel), converts to raw exactly as cantools' conversions do (``round((v - offset) /
 scale)``), saturates an integer raw value at its field's ends where the DBC range does
 not keep it inside (ODrive's file gives no ranges; cantools raises OverflowError for
-such a value even with ``strict=False``), and packs the raw fields (one `struct` when
-every signal is whole bytes, else shifts and masks into one integer); decoding unpacks
-and scales each field as cantools does (``raw * scale + offset``). So the bytes and
+such a value even with ``strict=False``), and packs the raw fields: with one `struct`
+when the payload splits into byte-aligned containers of 1, 2, 4 or 8 bytes (a signal
+that shares its container with others is a bit field in it: SSMP_Feedback is
+``<HhhBB``), else with shifts and masks into one integer; decoding unpacks and scales
+each field as cantools does (``raw * scale + offset``). So the bytes and
 values are the ones cantools gives, bit for bit (tests/test_codec.py checks that with
 hypothesis), at a fraction of the cost: no dict, no bitstruct, no per-signal objects.
 
@@ -100,20 +102,37 @@ def compile_message(
 
     env: dict[str, object] = {"_F32": _FLOAT[32], "_F64": _FLOAT[64], "CodecError": CodecError}
     args = [f"v{i}" for i in range(len(names))]
-    enc = [f"def encode({', '.join(args)}):", "    r = 0"]
+    index = {n: i for i, n in enumerate(names)}
+    enc = [f"def encode({', '.join(args)}):"]
     dec = ["def decode(data):"]
     dec.append(f"    if len(data) != {length}:")
     dec.append(f"        raise CodecError(f'{message.name}: DLC {{len(data)}}, expected {length}')")
-    layout = _struct_layout(message, names, checksum_signal)
-    # encode with the same struct: clamping and saturation keep every raw value in its field
-    pack_whole = layout is not None
-    if layout is not None:
+    layout = _containers(message)
+    if layout is not None:  # one struct (un)pack of byte-aligned containers does the bytes
         env["_S"] = struct.Struct(layout[0])
-    if layout is not None and not layout[1]:
-        pass  # no signals: only the length to check
-    elif layout is not None:  # whole bytes of natural sizes: one struct unpack does it all
-        dec.append(f"    {', '.join(layout[1])}, = _S.unpack(data)")
+        targets = []
+        for g, (byte0, size, sigs) in enumerate(layout[1]):
+            if _whole(sigs, size):
+                name = sigs[0].name
+                targets.append("_cs" if name == checksum_signal else f"x{index[name]}")
+                continue
+            targets.append(f"w{g}")
+            for sig in sigs:  # a field of the container: shift, mask, sign
+                i, shift, bits = index[sig.name], sig.start - 8 * byte0, sig.length
+                field = f"w{g} >> {shift}" if shift else f"w{g}"
+                if shift + bits < 8 * size:
+                    field = (
+                        f"({field}) & {(1 << bits) - 1:#x}"
+                        if shift
+                        else f"{field} & {(1 << bits) - 1:#x}"
+                    )
+                dec.append(f"    x{i} = {field}")
+                if sig.is_signed:
+                    dec.append(f"    if x{i} >> {bits - 1}: x{i} -= {1 << bits:#x}")
+        if targets:
+            dec.insert(3, f"    {', '.join(targets)}, = _S.unpack(data)")
     else:
+        enc.append("    r = 0")
         dec.append("    r = int.from_bytes(data, 'little')")
     outs = []
     for i, name in enumerate(names):
@@ -134,8 +153,12 @@ def compile_message(
         elif conv_name == "LinearIntegerConversion":
             env[f"_c{i}"] = conv.numeric_scaled_to_raw
             raw = f"_c{i}({v})"
-        else:  # LinearConversion
-            raw = f"({v} - {_literal(offset)}) / {_literal(scale)}"
+        else:  # LinearConversion; v - 0 is v, also for -0.0
+            raw = (
+                f"({v} - {_literal(offset)}) / {_literal(scale)}"
+                if offset
+                else f"{v} / {_literal(scale)}"
+            )
             raw = raw if s.is_float else f"round({raw})"
         if not s.is_float and not _fits(s):
             # the DBC range (if any) leaves room beyond the field: saturate the raw value
@@ -146,7 +169,7 @@ def compile_message(
             enc.append(f"    if a{i} < {lo_raw}: a{i} = {lo_raw}")
             enc.append(f"    elif a{i} > {hi_raw}: a{i} = {hi_raw}")
             raw = f"a{i}"
-        if pack_whole:
+        if layout is not None:
             if raw != f"a{i}":
                 enc.append(f"    a{i} = {raw}")
         else:
@@ -154,34 +177,49 @@ def compile_message(
                 f = "_F32" if s.length == 32 else "_F64"
                 raw = f"int.from_bytes({f}.pack({raw}), 'little')"
             enc.append(f"    r |= ({raw} & {mask:#x}) << {s.start}")
-        # decode: shift, mask, sign, scale
-        field = f"(r >> {s.start}) & {mask:#x}" if s.start else f"r & {mask:#x}"
+        # decode without a struct layout: shift, mask, sign
         if layout is None:
+            field = f"(r >> {s.start}) & {mask:#x}" if s.start else f"r & {mask:#x}"
             dec.append(f"    x{i} = {field}")
             if s.is_float:
                 f = "_F32" if s.length == 32 else "_F64"
                 dec.append(f"    x{i} = {f}.unpack(x{i}.to_bytes({s.length // 8}, 'little'))[0]")
             elif s.is_signed:
                 dec.append(f"    if x{i} >> {s.length - 1}: x{i} -= {1 << s.length:#x}")
+        # scale as cantools does (raw * scale + offset); + 0 changes nothing but -0.0,
+        # which a positive scale never gives
         if conv_name == "IdentityConversion":
             outs.append(f"x{i}")
         elif conv_name == "LinearIntegerConversion":
             outs.append(f"x{i} * {int(scale)} + {int(offset)}")
+        elif offset == 0 and scale > 0:
+            outs.append(f"x{i} * {_literal(scale)}")
         else:
             outs.append(f"x{i} * {_literal(scale)} + {_literal(offset)}")
-    if pack_whole:
-        assert layout is not None
-        fields = ["0" if t == "_" else "a" + t[1:] for t in layout[1]]
+    if layout is not None:
+        fields = []
+        for byte0, size, sigs in layout[1]:
+            if _whole(sigs, size):
+                name = sigs[0].name
+                fields.append("0" if name == checksum_signal else f"a{index[name]}")
+                continue
+            parts = []
+            for sig in sigs:
+                shift, m = sig.start - 8 * byte0, (1 << sig.length) - 1
+                parts.append(
+                    f"((a{index[sig.name]} & {m:#x}) << {shift})"
+                    if shift
+                    else f"(a{index[sig.name]} & {m:#x})"
+                )
+            fields.append(" | ".join(parts))
         enc.append(f"    d = bytearray(_S.pack({', '.join(fields)}))")
     else:
         enc.append(f"    d = bytearray(r.to_bytes({length}, 'little'))")
     if checksum_byte is not None:
         seed = (frame_id & 0xFF) + (frame_id >> 8)
         enc.append(f"    d[{checksum_byte}] = 0xFF ^ (({seed} + sum(d)) & 0xFF)")
-        dec.append(
-            f"    if data[{checksum_byte}] != 0xFF ^ (({seed} + sum(data) - "
-            f"data[{checksum_byte}]) & 0xFF):"
-        )
+        cs = "_cs" if layout is not None else f"data[{checksum_byte}]"
+        dec.append(f"    if {cs} != 0xFF ^ (({seed} + sum(data) - {cs}) & 0xFF):")
         dec.append(f"        raise CodecError('{message.name}: checksum mismatch')")
     enc.append("    return d")
     dec.append(f"    return ({', '.join(outs)}{',' if len(outs) == 1 else ''})")
@@ -225,21 +263,45 @@ def _fits(sig: cantools.database.Signal) -> bool:
     return field_lo <= lo <= hi <= field_hi
 
 
-def _struct_layout(
-    message: cantools.database.Message, names: tuple[str, ...], checksum_signal: str | None
-) -> tuple[str, list[str]] | None:
-    """A `struct` format and its targets (``x{i}`` by `names`, ``_`` for the checksum) if
-    every signal is whole bytes of 8/16/32/64 bits; else None (shifts and masks)."""
-    fmt, targets, byte = "<", [], 0
+def _containers(
+    message: cantools.database.Message,
+) -> tuple[str, list[tuple[int, int, list[cantools.database.Signal]]]] | None:
+    """The message as byte-aligned containers of 1, 2, 4 or 8 bytes, each holding the
+    signals whose bytes overlap: a `struct` format (``x`` for unused bytes) and the
+    containers (first byte, size, signals by start bit). A container that is one whole
+    signal is packed as that signal (signed, unsigned or float); any other is unsigned
+    and its signals are fields in it. None if a container has another size or a float
+    shares one (shifts and masks on the whole payload then)."""
+    groups: list[list] = []  # [first byte, end byte, signals]
     for sig in sorted(message.signals, key=lambda s: s.start):
-        if sig.start % 8 or sig.length not in _INT_CODES or sig.start // 8 < byte:
-            return None
-        if sig.is_float:
-            code = "f" if sig.length == 32 else "d"
+        first, end = sig.start // 8, (sig.start + sig.length - 1) // 8 + 1
+        if groups and first < groups[-1][1]:
+            groups[-1][1] = max(groups[-1][1], end)
+            groups[-1][2].append(sig)
         else:
-            code = _INT_CODES[sig.length]
-            code = code if sig.is_signed else code.upper()
-        fmt += "x" * (sig.start // 8 - byte) + code
-        byte = sig.start // 8 + sig.length // 8
-        targets.append("_" if sig.name == checksum_signal else f"x{names.index(sig.name)}")
-    return fmt + "x" * (message.length - byte), targets
+            groups.append([first, end, [sig]])
+    fmt, byte, out = "<", 0, []
+    for first, end, sigs in groups:
+        size = end - first
+        if 8 * size not in _INT_CODES:
+            return None
+        if _whole(sigs, size):
+            sig = sigs[0]
+            if sig.is_float:
+                code = "f" if sig.length == 32 else "d"
+            else:
+                code = _INT_CODES[sig.length]
+                code = code if sig.is_signed else code.upper()
+        elif any(s.is_float for s in sigs):
+            return None
+        else:
+            code = _INT_CODES[8 * size].upper()
+        fmt += "x" * (first - byte) + code
+        byte = end
+        out.append((first, size, sigs))
+    return fmt + "x" * (message.length - byte), out
+
+
+def _whole(sigs: list[cantools.database.Signal], size: int) -> bool:
+    """The container is one signal, all its bits."""
+    return len(sigs) == 1 and sigs[0].start % 8 == 0 and sigs[0].length == 8 * size
