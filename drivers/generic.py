@@ -18,6 +18,7 @@ from ssmp_ctrl.protocol.frames import (
     DriveFeedback,
     DriveState,
     DriveStatus,
+    FeedbackRow,
     FrameError,
     SsmpProtocol,
     TorqueCommand,
@@ -98,28 +99,24 @@ class GenericDriver(MotorDriver):
             return False
         wheel, decode = entry
         try:
-            values = decode(msg.data)
-            if not abs(values[1]) <= self.max_speed_rad_s:
-                raise FrameError(f"wheel speed {values[1]} rad/s is implausible")
-        except (CodecError, FrameError) as exc:
-            self.rejected += 1
-            self.rejections.append((wheel, str(exc)))
-            self.wheels[wheel].bad_in_row += 1
+            row = decode(msg.data)
+        except CodecError as exc:
+            self._reject(wheel, str(exc))
             return True
-        self._update(wheel, *values, now_s)
+        if not abs(row[1]) <= self.max_speed_rad_s:
+            self._reject(wheel, f"wheel speed {row[1]} rad/s is implausible")
+            return True
+        self._update(wheel, row, now_s)
         return True
 
-    def _update(
-        self,
-        wheel: int,
-        count: int,
-        speed_rad_s: float,
-        torque_Nm: float,
-        drive_state: int,
-        fault_code: int,
-        counter: int,
-        now_s: float,
-    ) -> None:
+    def _reject(self, wheel: int, why: str) -> None:
+        self.rejected += 1
+        self.rejections.append((wheel, why))
+        self.wheels[wheel].bad_in_row += 1
+
+    def _update(self, wheel: int, row: FeedbackRow, now_s: float) -> None:
+        """`wheels[wheel]` from one valid feedback (`FeedbackRow`: SSMP_Feedback's signals)."""
+        count, speed_rad_s, torque_Nm, drive_state, fault_code, counter = row
         w = self.wheels[wheel]
         last = self._last_count[wheel]
         if last is not None:
@@ -328,16 +325,15 @@ class MultiWheelDriver(GenericDriver):
         full = "FaultCode" in at
         for j, wheel in enumerate(wheels):
             v = values[k * j : k * (j + 1)]
-            self._update(
-                wheel,
+            row = (
                 v[at["EncoderCount"]],
                 v[at["WheelSpeed"]],
                 v[at["TorqueMeasured"]] if full else self._torque[wheel],
                 v[at["DriveState"]],
                 v[at["FaultCode"]] if full else self._code[wheel],
                 counter,
-                now_s,
             )
+            self._update(wheel, row, now_s)
         return True
 
     def setpoint(self, msg: can.Message) -> tuple[int, float] | None:
