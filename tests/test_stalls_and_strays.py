@@ -163,6 +163,10 @@ def test_sigstop_stall_never_uses_stale_feedback(
     # The third node's view: the controller really was stopped, and the first torque it
     # sent after SIGCONT that was not zero came after a fresh feedback frame of every
     # wheel (the frames of a cycle the stop cut short aside: those were computed before).
+    # Fresh: arrived after SIGCONT. The loop takes a frame as fresh if it arrived after
+    # its resume, an instant between SIGCONT and its first frame after it; a wheel's
+    # frame can arrive in that gap, tens of µs before the held cycle's first frame
+    # (seen: 1 run in 5), so the observer cannot place the resume closer than SIGCONT.
     during = [f for t, f in obs.frames if t_stop + 0.005 < t < t_cont and isinstance(f, Sync)]
     assert not during
     after = [(t, f) for t, f in obs.frames if t > t_cont]
@@ -172,7 +176,7 @@ def test_sigstop_stall_never_uses_stale_feedback(
     driving = [(t, f) for t, f in rest if isinstance(f, TorqueCommand) and f.enable and f.torque_Nm]
     if driving:
         t_first = driving[0][0]
-        fresh = {f.wheel for t, f in rest if isinstance(f, WheelFeedback) and t < t_first}
+        fresh = {f.wheel for t, f in after if isinstance(f, WheelFeedback) and t < t_first}
         assert fresh == {0, 1, 2, 3}, (fresh, driving[0])
 
 
