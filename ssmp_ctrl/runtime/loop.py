@@ -29,6 +29,7 @@ from ssmp_ctrl.runtime.series import StreamedSeries
 
 SPIN_S = 2e-4  # busy-wait this last stretch before a deadline
 MAX_DRAIN = 256  # frames read per cycle at most, so a flood cannot stall the loop
+BACKLOG_S = 0.5  # `begin` reads the frames queued before the first cycle for this long at most
 STOP_CYCLES = 3  # cycles of zero torque + disable before STOPPED
 HEARTBEAT_HZ = 10.0
 
@@ -335,13 +336,20 @@ class ControlLoop:
 
     # --- one cycle at a time (what `run` does, for benchmarks and tests) ----------------
     def begin(self) -> None:
-        """Enter ENABLING (a heartbeat is sent) and start the deadline grid now.
+        """Enter ENABLING (a heartbeat is sent), read what waits, start the deadline grid.
 
-        `run` calls it once; a caller stepping the loop itself calls it before the first
-        `step`."""
+        Real time: the frames queued since the bus was opened (the drives' feedback of
+        the set-up's tens of milliseconds, hundreds of frames at 1 kHz) are read here, as
+        the first cycle would read them, for at most BACKLOG_S, so that the first cycle on
+        the grid is not several periods long. `run` calls it once; a caller stepping the
+        loop itself calls it before the first `step`."""
         self._set_state(ControllerState.ENABLING)
         self._run_start_k = None
         self._prev_k = 0
+        if not self.lockstep:
+            give_up = time.monotonic() + BACKLOG_S
+            while self._read() and time.monotonic() < give_up:
+                pass
         self._deadline = time.monotonic()
 
     def restart_clock(self) -> None:
@@ -490,8 +498,9 @@ class ControlLoop:
             return _fault(StopReason.FEEDBACK_TIMEOUT, message, stale)
         return None
 
-    def _read(self) -> None:
-        """Drain the receive queue; in lockstep, first wait for the plant's full answer."""
+    def _read(self) -> bool:
+        """Drain the receive queue; in lockstep, first wait for the plant's full answer.
+        True if MAX_DRAIN frames were read (more may wait)."""
         recv, read, own, accept = self._recv, self.cycle.read, self._own_ids, self._accept
         now = self._k * self.period_s if self.lockstep else time.monotonic()
         # python-can stamps frames on the wall clock (virtual: at send; udp_multicast,
@@ -504,7 +513,7 @@ class ControlLoop:
                 remaining = give_up - time.monotonic()
                 if remaining <= 0 or self._stop_request is not None:
                     if self._stop_request is not None:
-                        return
+                        return False
                     raise LockstepTimeoutError(
                         f"lockstep: no answer to SYNC {self._k - 1} within "
                         f"{self.lockstep_timeout_s:g} s: missing {self._missing(want)}"
@@ -520,7 +529,7 @@ class ControlLoop:
         for _ in range(MAX_DRAIN):
             msg = recv(0.0)
             if msg is None:
-                break
+                return False
             if msg is _DISCARDED:
                 continue
             if accept is None:
@@ -528,6 +537,7 @@ class ControlLoop:
                     self._rx(msg, read, now)
             elif msg.arbitration_id in accept and not msg.is_extended_id:
                 self._rx(msg, read, now)
+        return True
 
     def _recv(self, timeout: float) -> can.Message | None:
         """One receive; a receive error (a datagram that is no frame, a driver hiccup) is
