@@ -16,6 +16,9 @@ from ssmp_ctrl.protocol import busload
 from ssmp_ctrl.protocol.frames import SsmpProtocol
 from ssmp_ctrl.runtime.session import make_driver
 
+GENERIC_PAIR_TARGET_US = 10.0  # issue 14: the generic driver's encode + decode per cycle
+ODRIVE_PAIR_ISSUE_US = 4.6 + 2.2  # issue 14's figure for the odrive driver, on its day
+
 
 def bench_drivers(s: Settings) -> list[Row]:
     """Each motor driver's per-cycle encode and decode, and the bus load of its frame set.
@@ -73,22 +76,31 @@ def bench_drivers(s: Settings) -> list[Row]:
         odrive.handle(op.heartbeat.message(n, 0, 8, 0, 0), 0.0)  # CLOSED_LOOP_CONTROL
     enc = [op.encoder.message(n, 1.25, 0.75) for n in nodes]
     tau, clock, rows = (12.5, 12.5, -3.25, -3.25), time.perf_counter_ns, []
-    for name, drv, answer in (
-        ("generic", generic, fb),
-        ("cia402", cia, tp),
-        ("odrive", odrive, enc),
-    ):
-        write, handle, n = drv.write, drv.handle, s.samples
-        w_ns, h_ns = np.empty(n), np.empty(n)
-        for i in range(-s.warmup, n):
+    drivers = (("generic", generic, fb), ("cia402", cia, tp), ("odrive", odrive, enc))
+    n = s.samples
+    times = {name: (np.empty(n), np.empty(n)) for name, _, _ in drivers}
+
+    def run(drv, answer, first: int, count: int, out=None) -> None:
+        write, handle = drv.write, drv.handle
+        for i in range(first, first + count):
             t0 = clock()
             write(tau, True)
             t1 = clock()
             for msg in answer:
                 handle(msg, i * 0.002)
             t2 = clock()
-            if i >= 0:
-                w_ns[i], h_ns[i] = t1 - t0, t2 - t1
+            if out is not None:
+                out[0][i], out[1][i] = t1 - t0, t2 - t1
+
+    for _, drv, answer in drivers:
+        run(drv, answer, -s.warmup, s.warmup)
+    for start in range(0, n, s.block):  # interleaved, so that a drift of the load hits all
+        for name, drv, answer in drivers:
+            run(drv, answer, start, min(s.block, n - start), times[name])
+    pair = {}
+    for name, drv, answer in drivers:
+        w_ns, h_ns = times[name]
+        pair[name] = float(np.median(w_ns) + np.median(h_ns)) / 1e3
         sent = drv.bus.sent // (n + s.warmup)  # type: ignore[attr-defined]
         for what, a, note in (
             ("encode (write)", w_ns, f"{sent} frames built and sent to a sink"),
@@ -96,6 +108,17 @@ def bench_drivers(s: Settings) -> list[Row]:
         ):
             med, p99 = median_p99_us(a)
             rows.append((f"driver {name}: {what}, median", med, "µs", f"p99 {p99:.1f} µs; {note}"))
+    met = "met" if pair["generic"] <= GENERIC_PAIR_TARGET_US else "missed"
+    rows.append((
+        "driver generic: encode + decode, medians", pair["generic"], "µs",
+        f"target ≤ {GENERIC_PAIR_TARGET_US:g} µs: {met}",
+    ))  # fmt: skip
+    rows.append((
+        "driver generic / odrive: encode + decode", pair["generic"] / pair["odrive"], "x",
+        f"same run, interleaved; issue 14's figures: {GENERIC_PAIR_TARGET_US:g} µs was "
+        f"{GENERIC_PAIR_TARGET_US / ODRIVE_PAIR_ISSUE_US:.2f}× the odrive pair then "
+        f"({ODRIVE_PAIR_ISSUE_US:g} µs)",
+    ))  # fmt: skip
     bits = busload.frame_bits
     loc = [proto.loc_pose.length, proto.loc_velocity.length]
     sync, hb = proto.sync.length, proto.heartbeat.length

@@ -138,7 +138,14 @@ def test_bridge_publishes_and_forwards_over_loopback_dds(tmp_path, dds_env, monk
     port = _free_port()
     out = tmp_path / "run"
     env = {**ssmp_env(), "CYCLONEDDS_URI": uri}
+    # The plan below starts at the origin, wherever the twists took the robot: as far as
+    # the lockstep run's speed let it drive in their second of wall time (2.2 m at 7.7×
+    # real time), and beyond 1 m the following-error window faults the run before the
+    # SIGINT. The window is not what this test is about: off.
+    config = tmp_path / "no-following-window.toml"
+    config.write_text("[safety]\nfollowing_error_m = inf\nfollowing_error_rad = inf\n")
     args = ["sil", "--bus", "virtual", "--lockstep", "--duration", "600", "--out", str(out)]
+    args += ["--config", str(config)]
     args += ["--reference", f"udp:{port}", "--ros2", "--ros-domain-id", str(domain)]
     with ssmp_process(args, env) as proc:
         deadline = time.monotonic() + 180
