@@ -175,3 +175,62 @@ def test_a_value_beyond_a_field_without_range_saturates_not_wraps() -> None:
     c = compile_message(db.get_message_by_name("Axis0_Set_Input_Pos"))
     assert c.names == ("Input_Pos", "Vel_FF", "Torque_FF")
     assert c.decode(c.encode(1.0, -40.0, 33.0)) == pytest.approx((1.0, -32.768, 32.767))
+
+
+@st.composite
+def _layouts(draw) -> cantools.database.Message:
+    """A little-endian message of random signals: gaps, bit fields sharing bytes, whole
+    aligned 8/16/32/64-bit fields, signed and unsigned, floats (aligned or not), the
+    identity, integer and fractional conversions; 1 to 64 bytes."""
+    length = draw(st.sampled_from([1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 64]))
+    signals: list[cantools.database.Signal] = []
+    bit = 0
+    while len(signals) < 12:
+        bit += draw(st.integers(0, 9))
+        room = 8 * length - bit
+        if room <= 0:
+            break
+        if draw(st.booleans()):  # whole bytes of a natural size where it fits
+            bit += -bit % 8
+            sizes = [n for n in (8, 16, 32, 64) if n <= 8 * length - bit]
+            if not sizes:
+                break
+            size = draw(st.sampled_from(sizes))
+        else:
+            size = draw(st.integers(1, min(room, 64)))
+        is_float = size in (32, 64) and draw(st.integers(0, 3)) == 0
+        scaled = not is_float and size <= 32  # wider: raw values beyond a double's 53 bits
+        scale = draw(st.sampled_from([1, 1, 0.5, 0.01, 3])) if scaled else 1
+        offset = draw(st.sampled_from([0, 0, -5.5, 10])) if scaled else 0
+        conversion = cantools.database.conversion.BaseConversion.factory(
+            scale=scale, offset=offset, is_float=is_float
+        )
+        signed = not is_float and draw(st.booleans())
+        signals.append(
+            cantools.database.can.Signal(
+                f"S{len(signals)}", start=bit, length=size, is_signed=signed, conversion=conversion
+            )
+        )
+        bit += size
+    if not signals:
+        signals.append(cantools.database.can.Signal("S0", start=0, length=1))
+    return cantools.database.can.Message(0x123, "Synthetic", length, signals, is_fd=length > 8)
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_any_layout_encodes_and_decodes_as_cantools(data) -> None:
+    """Beyond the DBCs of dbc/: the struct layout of byte-aligned containers (bit fields
+    in a shared container, whole fields) and the shift-and-mask fallback, on layouts
+    drawn at random, against cantools."""
+    m = data.draw(_layouts(), label="layout")
+    codec = compile_message(m)
+    values = {n: data.draw(_value(m.get_signal_by_name(n)), label=n) for n in codec.names}
+    got = codec.encode(*(values[n] for n in codec.names))
+    clamped = {n: _clamped(m.get_signal_by_name(n), v) for n, v in values.items()}
+    want = m.encode(clamped, strict=False, scaling=True)
+    assert bytes(got) == bytes(want), (values, got.hex(), want.hex())
+    payload = data.draw(st.binary(min_size=m.length, max_size=m.length), label="payload")
+    decoded = m.decode(payload, decode_choices=False, scaling=True)
+    for n, v in zip(codec.names, codec.decode(payload), strict=True):
+        assert _same(v, decoded[n]), (n, v, decoded[n])

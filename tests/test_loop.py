@@ -359,3 +359,38 @@ def test_stepping_the_loop_computes_what_run_computes() -> None:
     assert stepped.state == ControllerState.RUNNING  # the caller shuts down, not `step`
     assert len(stamps) == 6 * len(result.series)  # six stamps per RUNNING cycle
     assert stamps == sorted(stamps) and n == stepped.stats.cycles
+
+
+def test_begin_reads_the_backlog_before_the_first_deadline() -> None:
+    """Real time: the frames queued before `begin` (here 600 SSMP_Feedback frames, more
+    than two cycles' MAX_DRAIN) are read by `begin`, so the first cycle on the deadline
+    grid finds none of them; the driver holds the newest of each wheel."""
+    from ssmp_ctrl.core.trajectory import make_trajectory, offset_start
+    from ssmp_ctrl.protocol.frames import WheelFeedback
+    from ssmp_ctrl.runtime.cycle import ControlCycle
+    from ssmp_ctrl.runtime.loop import MAX_DRAIN, ControlLoop, TxTap
+    from ssmp_ctrl.runtime.session import make_driver
+
+    cfg = Config()
+    channel = virtual_channel()
+    bus, peer = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
+    try:
+        protocol = SsmpProtocol(cfg.frames, cfg.drives.node_ids)
+        tap = TxTap(bus, None)
+        driver = make_driver(cfg, tap, protocol)
+        traj = make_trajectory("circle")
+        cycle = ControlCycle(cfg, protocol, driver, traj, offset_start(traj))
+        loop = ControlLoop(cfg, bus, tap, protocol, driver, cycle, 1.0)
+        n = 150 * 4
+        assert n > 2 * MAX_DRAIN
+        for k in range(n // 4):
+            for w in range(4):
+                peer.send(protocol.encode_feedback(WheelFeedback(w, k, 0.0, 0.0, 1, 0, k & 0xF)))
+        loop.begin()
+        assert loop.stats.frames_in == n and bus.recv(0.0) is None
+        assert [w.counter for w in driver.wheels] == [(n // 4 - 1) & 0xF] * 4
+        assert loop.step(paced=False) is None  # the drives report ENABLED: RUNNING next
+        assert loop.stats.frames_in == n  # the first cycle had nothing old to read
+    finally:
+        bus.shutdown()
+        peer.shutdown()

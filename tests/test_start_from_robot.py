@@ -228,10 +228,11 @@ def test_run_shows_only_robot_options(capsys) -> None:
 def test_a_backlog_queued_before_the_first_cycle_never_faults_the_run(tmp_path, monkeypatch):
     """Frames pile up in the receive queue between the start-up and the first cycle (here
     the start of the GC discipline made 0.8 s slow, as a collection is in a slow VM: some
-    4800 frames of the real-time plant, 19× what one cycle drains). ENABLING drains them
-    256 a cycle and waits for fresh ENABLED feedback; the watchdogs start with RUNNING,
-    so the stale backlog never faults the run (issue 11: frames on the bus before the
-    start never fault it)."""
+    4800 frames of the real-time plant, 19× what one cycle drains). `ControlLoop.begin`
+    reads them before the deadline grid starts (for 0.5 s at most; what is left, ENABLING
+    drains 256 a cycle), ENABLING waits for fresh ENABLED feedback, and the watchdogs
+    start with RUNNING, so the stale backlog never faults the run (issue 11: frames on
+    the bus before the start never fault it)."""
     from ssmp_ctrl.runtime import gc_policy
 
     start = gc_policy.GcDiscipline.start
