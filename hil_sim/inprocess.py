@@ -49,6 +49,12 @@ IDLE_POLL_S = 0.001  # longest sleep of a waiting `recv` (frames from periodic t
 
 
 def _copy(msg: can.Message) -> can.Message:
+    """A snapshot of a sent frame, which the plant reads later (at the controller's next
+    receive): the drivers reuse their message objects, a new payload per send, and the
+    stop path sends one several times before a receive. The payload as `bytes`, not
+    `copy.copy(msg)`: python-can's `Message.__copy__` shares the payload's `bytearray`,
+    which a sender may still change in place. Cheaper than the `deepcopy` python-can's
+    `virtual` makes of every frame."""
     return can.Message(
         timestamp=msg.timestamp,
         arbitration_id=msg.arbitration_id,
