@@ -35,6 +35,7 @@ from ssmp_ctrl.params import ConfigError
 SUFFIXES = (".log", ".asc", ".blf")
 TEXT_SUFFIXES = (".log", ".asc")
 FLUSH_INTERVAL_S = 0.05
+_HEADS = 4096  # `.log`: line prefixes kept, one per (ID, ext, fd, brs)
 _BUFFER_BYTES = 1 << 20  # more than 100 ms of frames at 1 kHz (~25 kB), so only flush() writes
 
 
@@ -87,6 +88,7 @@ class FrameLog:
         self._candump = path.suffix.lower() == ".log"
         ch = self.channel if self.channel is not None else "vcan0"
         self._candump_channel = f"can{ch}" if ch.isdigit() else ch
+        self._heads: dict[tuple, str] = {}  # `.log`: (ID, ext, fd, brs) → its line's middle
         self._first_s: float | None = None  # timestamp of the first frame written
         self.clamped = 0  # frames stamped before the first one, written at its time
         self.flushes = 0
@@ -152,7 +154,7 @@ class FrameLog:
         ID#DATA R|T``, FD as ``ID##<flags>DATA``, a time before the first frame's at the
         first frame's), formatted here in one pass and written at once: a third of the
         writer's cost per frame. Error and remote frames go through the writer itself."""
-        writer, out, channel = self._writer, [], self._candump_channel
+        writer, out, channel, heads = self._writer, [], self._candump_channel, self._heads
         if writer.last_timestamp is None:  # the writer's first-frame time, as it sets it
             writer.last_timestamp = first or 0.0
         first = writer.last_timestamp
@@ -176,10 +178,16 @@ class FrameLog:
             if ts < first:
                 ts = first
                 self.clamped += 1
-            head = f"{aid:08X}#" if ext else f"{aid:03X}#"
-            if fd:
-                head += "#1" if brs else "#0"
-            out.append(f"({ts:f}) {channel} {head}{data.hex().upper()}{eol}")
+            key = (aid, ext, fd, brs)
+            head = heads.get(key)
+            if head is None:  # ") channel ID#", FD "ID##<flags>": once per kind of frame
+                head = f"{aid:08X}#" if ext else f"{aid:03X}#"
+                if fd:
+                    head += "#1" if brs else "#0"
+                head = f") {channel} {head}"
+                if len(heads) < _HEADS:  # a flood of foreign IDs: formatted, not kept
+                    heads[key] = head
+            out.append(f"({ts:f}{head}{data.hex().upper()}{eol}")
         if out:
             self._file.write("".join(out))
 
