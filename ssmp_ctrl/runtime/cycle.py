@@ -91,23 +91,18 @@ class ControlCycle:
         self.max_heading_jump_rad = cfg.safety.max_heading_jump_rad
         self.sim_step = -1  # lockstep: the last SSMP_Sync cycle the plant finished answering
         # the halves of a localization sample: (x, y, phi, counter), (v, v_lat, omega, counter)
-        self._pose: tuple | None = None
-        self._velocity: tuple | None = None
+        self._halves: list[tuple | None] = [None, None]
         # received ID → its reader, one look-up per frame: the driver's IDs straight to
         # `driver.handle`, LocPose and LocVelocity straight to their compiled decoders;
-        # every other frame (and any frame while the driver reads all IDs) `_read_any`
+        # every other frame (and any frame while the driver reads all IDs) `_read_drive`,
+        # which hands it to the protocol's decoder if the driver does not take it
         self._readers: dict[int, Callable[[can.Message, float], None]] = {}
         ids = driver.read_ids()
         if ids is not None:
             self._readers = dict.fromkeys(ids, self._read_drive)
-            for codec, reader in (
-                (protocol.loc_pose, self._read_pose),
-                (protocol.loc_velocity, self._read_velocity),
-            ):
+            for half, codec in enumerate((protocol.loc_pose, protocol.loc_velocity)):
                 if codec.frame_id not in ids:
-                    self._readers[codec.frame_id] = reader
-        self._decode_pose = protocol.loc_pose.compiled.decode
-        self._decode_velocity = protocol.loc_velocity.compiled.decode
+                    self._readers[codec.frame_id] = self._loc_reader(codec.compiled.decode, half)
         self._fresh_loc: Localization | None = None
         self._last_tau = (0.0, 0.0, 0.0, 0.0)
 
@@ -116,12 +111,12 @@ class ControlCycle:
         self.read_s = now_s
         reader = self._readers.get(msg.arbitration_id)
         if reader is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
-            self._read_any(msg, now_s)
+            self._read_drive(msg, now_s)
         else:
             reader(msg, now_s)
 
     def _read_drive(self, msg: can.Message, now_s: float) -> None:
-        """One of the driver's IDs (`MotorDriver.read_ids`)."""
+        """The driver's frame if it takes it, else the protocol's meaning of it."""
         rejected = self.driver.rejected
         if self.driver.handle(msg, now_s):
             if self.driver.rejected == rejected:
@@ -129,36 +124,26 @@ class ControlCycle:
             else:
                 self.counts.rejected += 1
             return
-        self._read_any(msg, now_s, driver_asked=True)
+        self._read_protocol(msg, now_s)
 
-    def _read_pose(self, msg: can.Message, now_s: float) -> None:
-        try:
-            self._pose = self._decode_pose(msg.data)
-        except CodecError:
-            self.counts.rejected += 1
-            return
-        self.counts.accepted += 1
-        self._pair(now_s)
+    def _loc_reader(self, decode, half: int) -> Callable[[can.Message, float], None]:
+        """The reader of one half of a localization sample (0: LocPose, 1: LocVelocity),
+        straight from its compiled decoder."""
+        halves, counts, pair = self._halves, self.counts, self._pair
 
-    def _read_velocity(self, msg: can.Message, now_s: float) -> None:
-        try:
-            self._velocity = self._decode_velocity(msg.data)
-        except CodecError:
-            self.counts.rejected += 1
-            return
-        self.counts.accepted += 1
-        self._pair(now_s)
-
-    def _read_any(self, msg: can.Message, now_s: float, driver_asked: bool = False) -> None:
-        """Any frame: the driver's if it takes it, else the protocol's meaning of it."""
-        if not driver_asked:
-            rejected = self.driver.rejected
-            if self.driver.handle(msg, now_s):
-                if self.driver.rejected == rejected:
-                    self.counts.accepted += 1
-                else:
-                    self.counts.rejected += 1
+        def read(msg: can.Message, now_s: float) -> None:
+            try:
+                halves[half] = decode(msg.data)
+            except CodecError:
+                counts.rejected += 1
                 return
+            counts.accepted += 1
+            pair(now_s)
+
+        return read
+
+    def _read_protocol(self, msg: can.Message, now_s: float) -> None:
+        """A frame the driver did not take: the protocol's meaning of it."""
         try:
             frame = self.protocol.decode(msg)
         except FrameError:
@@ -169,9 +154,9 @@ class ControlCycle:
             return
         self.counts.accepted += 1
         if isinstance(frame, LocPose):
-            self._pose = (frame.x_m, frame.y_m, frame.phi_rad, frame.counter)
+            self._halves[0] = (frame.x_m, frame.y_m, frame.phi_rad, frame.counter)
         elif isinstance(frame, LocVelocity):
-            self._velocity = (frame.v_mps, frame.v_lat_mps, frame.omega_rad_s, frame.counter)
+            self._halves[1] = (frame.v_mps, frame.v_lat_mps, frame.omega_rad_s, frame.counter)
         elif isinstance(frame, SimStep):
             self.sim_step = frame.cycle
             return
@@ -181,9 +166,10 @@ class ControlCycle:
 
     def _pair(self, now_s: float) -> None:
         """A localization sample once both halves of one counter are in."""
-        p, v = self._pose, self._velocity
+        halves = self._halves
+        p, v = halves
         if p is not None and v is not None and p[3] == v[3]:
-            self._pose = self._velocity = None
+            halves[0] = halves[1] = None
             x, y, phi, counter = p
             if (self.loc_received or self._asserted) and self._implausible(x, y, phi):
                 # LocPose has no checksum: a flipped bit jumps. The frame that completed
