@@ -1,12 +1,13 @@
 """ID filters (`ControlLoop.filter_bus`, bus.filter_ids): with them, a foreign frame and
-the echo of our own frame never reach the loop's reader (`ControlLoop._rx`: the echo
-check, the log, the counts, the decode); without them (`--no-id-filter`,
-bus.filter_ids = false) both do, as before.
+the echo of our own frame never get past the loop's drain (`ControlLoop._drain`) to the
+echo check (`TxTap.is_echo`), the log, the counts and the decode (`ControlCycle.read`);
+without them (`--no-id-filter`, bus.filter_ids = false) both do, as before.
 
 Lockstep runs over udp_multicast on loopback (its own port: it echoes every frame to its
 sender), the plant in a thread on a second udp bus, a third bus sending a foreign frame
-(an ID no ssmp or drive frame uses) every 2 ms meanwhile. What `ControlLoop._rx` is
-given is recorded. (SocketCAN filters in the kernel: tests/socketcan/.)"""
+(an ID no ssmp or drive frame uses) every 2 ms meanwhile. What `TxTap.is_echo` (called
+while frames of ours may come back) or else `ControlCycle.read` is given is recorded.
+(SocketCAN filters in the kernel: tests/socketcan/.)"""
 
 from __future__ import annotations
 
@@ -21,7 +22,8 @@ from ssmp_ctrl.core.trajectory import make_trajectory
 from ssmp_ctrl.params import Config
 from ssmp_ctrl.protocol.frames import SsmpProtocol
 from ssmp_ctrl.runtime.bus import UDP_GROUP, filters_in_interface, id_filters
-from ssmp_ctrl.runtime.loop import ControlLoop
+from ssmp_ctrl.runtime.cycle import ControlCycle
+from ssmp_ctrl.runtime.loop import TxTap
 from ssmp_ctrl.runtime.session import run_controller
 from tests.can_helpers import free_udp_port, spec_for, udp_bus, virtual_channel
 
@@ -52,13 +54,19 @@ def _run(tmp_path, monkeypatch, driver: str, filter_ids: bool, frame_set: str = 
         can.Bus(interface="udp_multicast", channel=UDP_GROUP, port=port, fd=fd) for _ in range(2)
     )
     received: list[can.Message] = []
-    rx = ControlLoop._rx
+    is_echo, read = TxTap.is_echo, ControlCycle.read
 
-    def recording(self, msg: can.Message, read, now: float) -> None:
+    def echo_recording(self, msg: can.Message) -> bool:
         received.append(msg)
-        rx(self, msg, read, now)
+        return is_echo(self, msg)
 
-    monkeypatch.setattr(ControlLoop, "_rx", recording)
+    def read_recording(self, msg: can.Message, now_s: float) -> None:
+        if not received or received[-1] is not msg:  # not already seen by is_echo
+            received.append(msg)
+        read(self, msg, now_s)
+
+    monkeypatch.setattr(TxTap, "is_echo", echo_recording)
+    monkeypatch.setattr(ControlCycle, "read", read_recording)
     stop = threading.Event()
     foreign = threading.Thread(target=_foreign, args=(port, stop), daemon=True)
     plant = start_plant_thread(cfg, plant_bus, spec.initial_pose, True, idle_timeout_s=None)
@@ -105,7 +113,7 @@ def test_without_filters_the_loop_reads_both(tmp_path, monkeypatch) -> None:
     """The same run unfiltered: the foreign frames and the echoes do reach the reader (so
     the test above sees their absence, not a run without them). CiA 402: its SYNC,
     RPDOs and heartbeat are not among the IDs the loop drops as its own, so their echoes
-    reach `_rx`, and `TxTap.is_echo` drops them there."""
+    reach `TxTap.is_echo`, which drops them."""
     received, summary = _run(tmp_path, monkeypatch, "cia402", filter_ids=False)
     assert summary["final_state"] == "STOPPED", summary["stop_message"]
     assert summary["loop"]["id_filters"] == 0

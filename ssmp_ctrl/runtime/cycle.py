@@ -97,6 +97,7 @@ class ControlCycle:
         # every other frame (and any frame while the driver reads all IDs) `_read_drive`,
         # which hands it to the protocol's decoder if the driver does not take it
         self._readers: dict[int, Callable[[can.Message, float], None]] = {}
+        self._read_drive = self._drive_reader()
         ids = driver.read_ids()
         if ids is not None:
             self._readers = dict.fromkeys(ids, self._read_drive)
@@ -115,16 +116,24 @@ class ControlCycle:
         else:
             reader(msg, now_s)
 
-    def _read_drive(self, msg: can.Message, now_s: float) -> None:
-        """The driver's frame if it takes it, else the protocol's meaning of it."""
-        rejected = self.driver.rejected
-        if self.driver.handle(msg, now_s):
-            if self.driver.rejected == rejected:
-                self.counts.accepted += 1
-            else:
-                self.counts.rejected += 1
-            return
-        self._read_protocol(msg, now_s)
+    def _drive_reader(self) -> Callable[[can.Message, float], None]:
+        """The reader of the driver's frames: the driver's frame if it takes it, else the
+        protocol's meaning of it (`_read_protocol`)."""
+        driver, handle, counts, read_protocol = (
+            self.driver, self.driver.handle, self.counts, self._read_protocol
+        )  # fmt: skip
+
+        def read(msg: can.Message, now_s: float) -> None:
+            rejected = driver.rejected
+            if handle(msg, now_s):
+                if driver.rejected == rejected:
+                    counts.accepted += 1
+                else:
+                    counts.rejected += 1
+                return
+            read_protocol(msg, now_s)
+
+        return read
 
     def _loc_reader(self, decode, half: int) -> Callable[[can.Message, float], None]:
         """The reader of one half of a localization sample (0: LocPose, 1: LocVelocity),
@@ -197,8 +206,9 @@ class ControlCycle:
         """The measurement and the torques for [t, t + dt) from what was read since the last."""
         if self.inject is not None:
             self.inject(self.driver, self.read_s)
-        speeds = tuple(w.speed_rad_s for w in self.driver.wheels)
-        m = self.estimator.update(speeds, self._fresh_loc, side_torques(self._last_tau), dt)  # type: ignore[arg-type]
+        w1, w2, w3, w4 = self.driver.wheels
+        speeds = (w1.speed_rad_s, w2.speed_rad_s, w3.speed_rad_s, w4.speed_rad_s)
+        m = self.estimator.update(speeds, self._fresh_loc, side_torques(self._last_tau), dt)
         self._fresh_loc = None
         if self.start_pose is None:
             self.start_pose = (m.x, m.y, m.phi)

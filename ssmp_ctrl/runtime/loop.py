@@ -52,7 +52,7 @@ class TxTap:
         self.log = log
         self.sent = 0
         self.echoes = 0  # own frames received back, neither read nor logged
-        self._unechoed: dict[tuple[int, bytes], deque[float]] = {}  # key → send stamps
+        self.unechoed: dict[tuple[int, bytes], deque[float]] = {}  # key → send stamps
         self._sent_at: deque[tuple[float, tuple[int, bytes]]] = deque()
         self.failed = 0  # sends given up while tolerant
         self.tolerant = False
@@ -88,15 +88,15 @@ class TxTap:
         if admitted is not None and msg.arbitration_id not in admitted:
             return  # filtered out by the interface: never comes back
         key = (msg.arbitration_id, bytes(msg.data))
-        stamps = self._unechoed.get(key)
+        stamps = self.unechoed.get(key)
         if stamps is None:
-            stamps = self._unechoed[key] = deque()
+            stamps = self.unechoed[key] = deque()
         stamps.append(stamp)
         self._sent_at.append((stamp, key))
 
     def is_echo(self, msg: can.Message) -> bool:
         """True (and counted) if `msg` is one of our sent frames coming back."""
-        sent_at, unechoed = self._sent_at, self._unechoed
+        sent_at, unechoed = self._sent_at, self.unechoed
         if not unechoed:  # nothing of ours can be on its way back (what is left is echoed)
             sent_at.clear()
             return False
@@ -266,6 +266,8 @@ class ControlLoop:
         self._recv_errors_in_row = 0
         self._wall_to_mono = 0.0  # real-time: monotonic − wall clock, set at each read
         self._following_start: tuple[float, float] | None = None  # (m, rad) at RUNNING
+        self._feedback_timeout_s = cfg.drives.feedback_timeout_s  # the watchdogs' limits
+        self._localization_timeout_s = cfg.safety.localization_timeout_s
 
     def read_ids(self) -> frozenset[int] | None:
         """The IDs the loop reads: the driver's (`MotorDriver.read_ids`), LocPose,
@@ -501,7 +503,6 @@ class ControlLoop:
     def _read(self) -> bool:
         """Drain the receive queue; in lockstep, first wait for the plant's full answer.
         True if MAX_DRAIN frames were read (more may wait)."""
-        recv, read, own, accept = self._recv, self.cycle.read, self._own_ids, self._accept
         now = self._k * self.period_s if self.lockstep else time.monotonic()
         # python-can stamps frames on the wall clock (virtual: at send; udp_multicast,
         # socketcan: the kernel's receive time): mapped onto the loop's monotonic clock.
@@ -518,26 +519,54 @@ class ControlLoop:
                         f"lockstep: no answer to SYNC {self._k - 1} within "
                         f"{self.lockstep_timeout_s:g} s: missing {self._missing(want)}"
                     )
-                msg = recv(min(remaining, 0.05))
-                if msg is None or msg is _DISCARDED:
-                    continue
+                msg = self._recv(min(remaining, 0.05))
+                if msg is not None and msg is not _DISCARDED:
+                    self._drain(now, msg)  # this frame, then what else is queued
+        return self._drain(now)
+
+    def _drain(self, now: float, msg: can.Message | None = None) -> bool:
+        """`msg` (a frame already received) and the frames queued, MAX_DRAIN at most,
+        without waiting: each of the IDs read (all but our own without `filter_bus`) not
+        an echo of ours (`TxTap.is_echo`), logged, counted and handed to
+        `ControlCycle.read` with its arrival time. True if MAX_DRAIN frames were read.
+        The real-time cycle's hot path: the receive and the per-frame steps are written
+        out in the loop (a call less per frame each)."""
+        bus_recv, read, own, accept = self.bus.recv, self.cycle.read, self._own_ids, self._accept
+        tap, log = self.tap, self.log
+        unechoed = tap.unechoed  # empty (the case with `filter_bus`): no echo to look for
+        shift = None if self.lockstep else self._wall_to_mono
+        n = 0
+        try:
+            for _ in range(MAX_DRAIN):
+                if msg is None:
+                    try:
+                        msg = bus_recv(0.0)
+                    except can.CanError as exc:
+                        self._recv_failed(exc)
+                        continue
+                    if msg is None:
+                        return False
+                    if self._recv_errors_in_row:
+                        self._recv_errors_in_row = 0
+                frame, msg = msg, None
                 if accept is None:
-                    if msg.arbitration_id not in own:
-                        self._rx(msg, read, now)
-                elif msg.arbitration_id in accept and not msg.is_extended_id:
-                    self._rx(msg, read, now)
-        for _ in range(MAX_DRAIN):
-            msg = recv(0.0)
-            if msg is None:
-                return False
-            if msg is _DISCARDED:
-                continue
-            if accept is None:
-                if msg.arbitration_id not in own:
-                    self._rx(msg, read, now)
-            elif msg.arbitration_id in accept and not msg.is_extended_id:
-                self._rx(msg, read, now)
-        return True
+                    if frame.arbitration_id in own:
+                        continue
+                elif frame.arbitration_id not in accept or frame.is_extended_id:
+                    continue
+                if unechoed and tap.is_echo(frame):
+                    continue
+                n += 1
+                if log is not None:
+                    log.rx(frame)
+                if shift is not None and frame.timestamp > 0:  # its arrival, never the future
+                    arrived = frame.timestamp + shift
+                    read(frame, arrived if arrived < now else now)
+                else:
+                    read(frame, now)
+            return True
+        finally:
+            self.stats.frames_in += n
 
     def _recv(self, timeout: float) -> can.Message | None:
         """One receive; a receive error (a datagram that is no frame, a driver hiccup) is
@@ -545,27 +574,22 @@ class ControlLoop:
         try:
             msg = self.bus.recv(timeout)
         except can.CanError as exc:
-            self.stats.recv_errors += 1
-            self._recv_errors_in_row += 1
-            self._event("discarded", None, f"receive error: {exc}")
-            if self._recv_errors_in_row >= self.cfg.safety.max_bad_frames:
-                raise ReceiveFailedError(
-                    f"CAN receive failed {self._recv_errors_in_row} times in a row: {exc}"
-                ) from None
-            return _DISCARDED
+            return self._recv_failed(exc)
         if msg is not None:
             self._recv_errors_in_row = 0
         return msg
 
-    def _rx(self, msg: can.Message, read, now: float) -> None:
-        if self.tap.is_echo(msg):
-            return
-        self.stats.frames_in += 1
-        if self.log is not None:
-            self.log.rx(msg)
-        if not self.lockstep and msg.timestamp > 0:  # arrival time, never in the future
-            now = min(now, msg.timestamp + self._wall_to_mono)
-        read(msg, now)
+    def _recv_failed(self, exc: can.CanError) -> can.Message:
+        """A receive that raised: counted, an event; `safety.max_bad_frames` in a row raise
+        `ReceiveFailedError`. Returns `_DISCARDED`."""
+        self.stats.recv_errors += 1
+        self._recv_errors_in_row += 1
+        self._event("discarded", None, f"receive error: {exc}")
+        if self._recv_errors_in_row >= self.cfg.safety.max_bad_frames:
+            raise ReceiveFailedError(
+                f"CAN receive failed {self._recv_errors_in_row} times in a row: {exc}"
+            ) from None
+        return _DISCARDED
 
     def _answered(self, want: int) -> bool:
         """The plant's answer to the last SYNC is complete (or marked complete: SimStep)."""
@@ -585,23 +609,24 @@ class ControlLoop:
         return ", ".join(names) + f" (counter {want})"
 
     def _check_feedback(self, now: float) -> Stop | None:
-        """The watchdogs of a RUNNING cycle; the first that trips, or None."""
-        for wheel, why in self.driver.rejections:
-            self._event("discarded", wheel + 1, why)
-        self.driver.rejections.clear()
-        faults = self.driver.faults()
-        if faults:
-            f = faults[0]
-            return _fault(StopReason.DRIVE_FAULT, f"{self._wheel(f.wheel)}: {f.reason}", f.wheel)
-        limit, safety = self.cfg.drives.feedback_timeout_s, self.cfg.safety
-        oldest = 0.0
-        for i, w in enumerate(self.driver.wheels):
-            if w.received_s is None or now - w.received_s > limit:
-                age = (
-                    "never" if w.received_s is None else f"{(now - w.received_s) * 1e3:.1f} ms ago"
-                )
-                message = f"{self._wheel(i)}: last feedback {age} (limit {limit * 1e3:g} ms)"
-                return _fault(StopReason.FEEDBACK_TIMEOUT, message, i)
+        """The watchdogs of a RUNNING cycle; the first that trips, or None: a drive fault
+        (any wheel), then per wheel its feedback's age, stuck counter and bad frames in a
+        row, then the localization's stuck counter, implausible samples and age."""
+        driver, safety = self.driver, self.cfg.safety
+        rejections = driver.rejections
+        if rejections:
+            for wheel, why in rejections:
+                self._event("discarded", wheel + 1, why)
+            rejections.clear()
+        for i, w in enumerate(driver.wheels):  # as `MotorDriver.faults`, without the list
+            if w.fault:
+                return _fault(StopReason.DRIVE_FAULT, f"{self._wheel(i)}: {w.fault}", i)
+        limit = self._feedback_timeout_s
+        oldest = now
+        for i, w in enumerate(driver.wheels):
+            seen = w.received_s
+            if seen is None or now - seen > limit:
+                return self._feedback_timeout(i, now)
             if w.stale_in_row >= safety.max_stale_frames:
                 message = f"{self._wheel(i)}: feedback counter stuck at {w.counter}"
                 return _fault(
@@ -610,40 +635,46 @@ class ControlLoop:
             if w.bad_in_row >= safety.max_bad_frames:
                 message = f"{self._wheel(i)}: {w.bad_in_row} bad feedback frames in a row"
                 return _fault(StopReason.BAD_FRAMES, message, i)
-            oldest = max(oldest, now - w.received_s)
-        if self.cycle.loc_stale_in_row >= safety.max_stale_frames:
-            message = f"localization counter stuck for {self.cycle.loc_stale_in_row} samples"
+            if seen < oldest:
+                oldest = seen
+        cyc = self.cycle
+        if cyc.loc_stale_in_row >= safety.max_stale_frames:
+            message = f"localization counter stuck for {cyc.loc_stale_in_row} samples"
             return _fault(StopReason.LOCALIZATION_LOST, message)
-        if self.cycle.loc_bad_in_row >= safety.max_bad_frames:
-            message = f"{self.cycle.loc_bad_in_row} implausible localization samples in a row"
+        if cyc.loc_bad_in_row >= safety.max_bad_frames:
+            message = f"{cyc.loc_bad_in_row} implausible localization samples in a row"
             return _fault(StopReason.LOCALIZATION_LOST, message)
-        seen = self.cycle.loc_received_s
-        if seen is not None and now - seen > safety.localization_timeout_s:
-            message = f"localization lost: last sample {(now - seen) * 1e3:.0f} ms ago"
-            return _fault(StopReason.LOCALIZATION_LOST, message)
-        self.stats.max_feedback_age_s = max(self.stats.max_feedback_age_s, oldest)
-        return None
+        return self._check_localization_age(now, now - oldest)
 
     def _check_ages(self, now: float) -> Stop | None:
         """`_check_feedback` again later in the same cycle, with no frame read since: only
         the ages can have changed (a wheel's feedback, then the localization's), so only
-        they are checked, in the same order; the oldest wheel age goes to the statistics."""
-        limit = self.cfg.drives.feedback_timeout_s
-        oldest = 0.0
+        they are checked, in the same order."""
+        limit = self._feedback_timeout_s
+        oldest = now
         for i, w in enumerate(self.driver.wheels):
             seen = w.received_s
             if seen is None or now - seen > limit:
-                age = "never" if seen is None else f"{(now - seen) * 1e3:.1f} ms ago"
-                message = f"{self._wheel(i)}: last feedback {age} (limit {limit * 1e3:g} ms)"
-                return _fault(StopReason.FEEDBACK_TIMEOUT, message, i)
-            if now - seen > oldest:
-                oldest = now - seen
+                return self._feedback_timeout(i, now)
+            if seen < oldest:
+                oldest = seen
+        return self._check_localization_age(now, now - oldest)
+
+    def _feedback_timeout(self, wheel: int, now: float) -> Stop:
+        seen, limit = self.driver.wheels[wheel].received_s, self._feedback_timeout_s
+        age = "never" if seen is None else f"{(now - seen) * 1e3:.1f} ms ago"
+        message = f"{self._wheel(wheel)}: last feedback {age} (limit {limit * 1e3:g} ms)"
+        return _fault(StopReason.FEEDBACK_TIMEOUT, message, wheel)
+
+    def _check_localization_age(self, now: float, feedback_age_s: float) -> Stop | None:
+        """The last watchdog of either check: the localization's age; if it passes, the
+        oldest wheel feedback's age (`feedback_age_s`) goes to the statistics."""
         seen = self.cycle.loc_received_s
-        if seen is not None and now - seen > self.cfg.safety.localization_timeout_s:
+        if seen is not None and now - seen > self._localization_timeout_s:
             message = f"localization lost: last sample {(now - seen) * 1e3:.0f} ms ago"
             return _fault(StopReason.LOCALIZATION_LOST, message)
-        if oldest > self.stats.max_feedback_age_s:
-            self.stats.max_feedback_age_s = oldest
+        if feedback_age_s > self.stats.max_feedback_age_s:
+            self.stats.max_feedback_age_s = feedback_age_s
         return None
 
     def _check_following(self, out, t: float) -> Stop | None:
