@@ -217,20 +217,43 @@ def _layouts(draw) -> cantools.database.Message:
     return cantools.database.can.Message(0x123, "Synthetic", length, signals, is_fd=length > 8)
 
 
+def _with_checksum(
+    m: cantools.database.Message, wanted: bool
+) -> tuple[cantools.database.Message, str | None]:
+    """`m` with a Checksum signal in its first byte no signal uses, if `wanted` and there
+    is one (the ssmp rule: tests/test_codec.py's `_reference_checksum`)."""
+    used = {b for s in m.signals for b in range(s.start // 8, (s.start + s.length - 1) // 8 + 1)}
+    free = [b for b in range(m.length) if b not in used]
+    if not wanted or not free:
+        return m, None
+    checksum = cantools.database.can.Signal("Checksum", start=8 * free[0], length=8)
+    message = cantools.database.can.Message(
+        m.frame_id, m.name, m.length, [*m.signals, checksum], is_fd=m.is_fd
+    )
+    return message, "Checksum"
+
+
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_any_layout_encodes_and_decodes_as_cantools(data) -> None:
     """Beyond the DBCs of dbc/: the struct layout of byte-aligned containers (bit fields
     in a shared container, whole fields) and the shift-and-mask fallback, on layouts
-    drawn at random, against cantools."""
+    drawn at random, with and without a checksum byte, against cantools (the checksum
+    written into cantools' bytes by the rule, `_reference_checksum`)."""
     m = data.draw(_layouts(), label="layout")
-    codec = compile_message(m)
+    m, cs = _with_checksum(m, data.draw(st.booleans(), label="checksum"))
+    codec = compile_message(m, checksum_signal=cs)
     values = {n: data.draw(_value(m.get_signal_by_name(n)), label=n) for n in codec.names}
     got = codec.encode(*(values[n] for n in codec.names))
     clamped = {n: _clamped(m.get_signal_by_name(n), v) for n, v in values.items()}
-    want = m.encode(clamped, strict=False, scaling=True)
+    want = bytearray(m.encode(clamped | ({cs: 0} if cs else {}), strict=False, scaling=True))
+    if cs:
+        want[codec.checksum_byte] = _reference_checksum(m.frame_id, want, codec.checksum_byte)
     assert bytes(got) == bytes(want), (values, got.hex(), want.hex())
-    payload = data.draw(st.binary(min_size=m.length, max_size=m.length), label="payload")
+    payload = bytearray(data.draw(st.binary(min_size=m.length, max_size=m.length), label="payload"))
+    if cs:
+        byte = codec.checksum_byte
+        payload[byte] = _reference_checksum(m.frame_id, payload, byte)
     decoded = m.decode(payload, decode_choices=False, scaling=True)
     for n, v in zip(codec.names, codec.decode(payload), strict=True):
         assert _same(v, decoded[n]), (n, v, decoded[n])

@@ -17,7 +17,9 @@ values are the ones cantools gives, bit for bit (tests/test_codec.py checks that
 hypothesis), at a fraction of the cost: no dict, no bitstruct, no per-signal objects.
 
 An optional checksum signal is filled in on encode and checked on decode with the
-ssmp rule: 0xFF XOR (sum of the other payload bytes + both ID bytes) mod 256.
+ssmp rule: 0xFF XOR (sum of the other payload bytes + both ID bytes) mod 256. With a
+struct layout the encoder sums the raw values' bytes arithmetically (`_byte_sum`) and
+packs once, checksum included.
 
 Supported: little-endian (Intel) integer signals and 32/64-bit IEEE floats, not
 multiplexed, in messages of up to 64 bytes (CAN FD). Anything else raises
@@ -45,7 +47,7 @@ class CompiledMessage:
     """One DBC message as generated functions.
 
     `encode(*values)` takes the signals in `names` order (the checksum, if any, is not
-    among them) and returns the payload as a new `bytearray`; `decode(data)` returns
+    among them) and returns the payload as `bytes`; `decode(data)` returns
     the values in the same order, after checking length and checksum."""
 
     name: str
@@ -53,7 +55,7 @@ class CompiledMessage:
     length: int
     names: tuple[str, ...]
     checksum_byte: int | None
-    encode: Callable[..., bytearray]
+    encode: Callable[..., bytes]
     decode: Callable[[bytes | bytearray], tuple]
     source: str  # the generated code, for reading and debugging
 
@@ -196,32 +198,47 @@ def compile_message(
             outs.append(f"x{i} * {_literal(scale)}")
         else:
             outs.append(f"x{i} * {_literal(scale)} + {_literal(offset)}")
+    seed = (frame_id & 0xFF) + (frame_id >> 8)  # the checksum's: both ID bytes
     if layout is not None:
-        fields = []
-        for byte0, size, sigs in layout[1]:
+        fields, sums = [], []  # the pack's arguments; the byte sums of the other containers
+        for g, (byte0, size, sigs) in enumerate(layout[1]):
             if _whole(sigs, size):
-                name = sigs[0].name
-                fields.append("0" if name == checksum_signal else f"a{index[name]}")
-                continue
-            parts = []
-            for sig in sigs:
-                shift, m = sig.start - 8 * byte0, (1 << sig.length) - 1
-                parts.append(
-                    f"((a{index[sig.name]} & {m:#x}) << {shift})"
-                    if shift
-                    else f"(a{index[sig.name]} & {m:#x})"
-                )
-            fields.append(" | ".join(parts))
-        enc.append(f"    d = bytearray(_S.pack({', '.join(fields)}))")
+                sig = sigs[0]
+                if sig.name == checksum_signal:
+                    fields.append("_cs")
+                    continue
+                value = f"a{index[sig.name]}"
+            else:
+                parts = []
+                for sig in sigs:
+                    shift, m = sig.start - 8 * byte0, (1 << sig.length) - 1
+                    parts.append(
+                        f"((a{index[sig.name]} & {m:#x}) << {shift})"
+                        if shift
+                        else f"(a{index[sig.name]} & {m:#x})"
+                    )
+                value = " | ".join(parts)
+                if checksum_byte is not None:  # used twice: the pack and the sum
+                    enc.append(f"    c{g} = {value}")
+                    value = f"c{g}"
+            fields.append(value)
+            if checksum_byte is not None:
+                sums.append(_byte_sum(value, size, sigs))
+        if checksum_byte is not None:
+            # the checksum from the raw values, not from packed bytes: one pack
+            total = " + ".join([str(seed), *sums])
+            enc.append(f"    _cs = 0xFF ^ (({total}) & 0xFF)")
+        enc.append(f"    return _S.pack({', '.join(fields)})")
+    elif checksum_byte is not None:
+        enc.append(f"    d = r.to_bytes({length}, 'little')")
+        cs = f"(0xFF ^ (({seed} + sum(d)) & 0xFF))"
+        enc.append(f"    return (r | {cs} << {8 * checksum_byte}).to_bytes({length}, 'little')")
     else:
-        enc.append(f"    d = bytearray(r.to_bytes({length}, 'little'))")
+        enc.append(f"    return r.to_bytes({length}, 'little')")
     if checksum_byte is not None:
-        seed = (frame_id & 0xFF) + (frame_id >> 8)
-        enc.append(f"    d[{checksum_byte}] = 0xFF ^ (({seed} + sum(d)) & 0xFF)")
         cs = "_cs" if layout is not None else f"data[{checksum_byte}]"
         dec.append(f"    if {cs} != 0xFF ^ (({seed} + sum(data) - {cs}) & 0xFF):")
         dec.append(f"        raise CodecError('{message.name}: checksum mismatch')")
-    enc.append("    return d")
     dec.append(f"    return ({', '.join(outs)}{',' if len(outs) == 1 else ''})")
     source = "\n".join(enc) + "\n\n" + "\n".join(dec) + "\n"
     exec(compile(source, f"<codec {message.name}>", "exec"), env)  # generated above
@@ -300,6 +317,16 @@ def _containers(
         byte = end
         out.append((first, size, sigs))
     return fmt + "x" * (message.length - byte), out
+
+
+def _byte_sum(value: str, size: int, sigs: list[cantools.database.Signal]) -> str:
+    """Python for a number equal, modulo 256 (all the checksum keeps), to the sum of the
+    bytes `struct` packs a container's raw `value` into: byte k of an integer is
+    ``(value >> 8k) & 0xFF``, and the mask changes nothing modulo 256, for a negative
+    value (two's complement; ``>>`` is arithmetic) too."""
+    if len(sigs) == 1 and sigs[0].is_float:
+        return f"sum({'_F32' if sigs[0].length == 32 else '_F64'}.pack({value}))"
+    return " + ".join([value, *(f"({value} >> {8 * k})" for k in range(1, size))])
 
 
 def _whole(sigs: list[cantools.database.Signal], size: int) -> bool:

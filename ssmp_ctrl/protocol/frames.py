@@ -428,7 +428,7 @@ class SsmpProtocol:
 
     # --- encoders -------------------------------------------------------------------------
     @staticmethod
-    def _message(codec: _Codec, data: bytearray) -> can.Message:
+    def _message(codec: _Codec, data: bytes) -> can.Message:
         return codec.message_of(data)
 
     def _classic_only(self, what: str) -> None:
