@@ -237,9 +237,14 @@ def bench_can_cycle(s: Settings) -> list[Row]:
 class FloorRig:
     """python-can's floor for one cycle: the same bus work as `CycleRig` with pre-built
     frames (6 received, 5 sent on `virtual`) plus one `Controller.step`, nothing else.
-    The peer's 6 answer frames are sent untimed before each cycle."""
+    The peer's 6 answer frames are sent untimed before each cycle.
 
-    def __init__(self, channel: str):
+    `bytes_payload`: the 5 frames sent carry their payload as `bytes`, as the drivers'
+    and the loop's reused messages do since the codec returns `bytes`; else as
+    `can.Message` makes it, a `bytearray`. python-can's `virtual` deep-copies each frame
+    it sends, and a bytearray payload's deepcopy costs ~4 µs more than a bytes one's."""
+
+    def __init__(self, channel: str, bytes_payload: bool = False):
         cfg = Config()
         p = SsmpProtocol(cfg.frames, cfg.drives.node_ids)
         kw = {"interface": "virtual", "channel": channel}
@@ -248,6 +253,9 @@ class FloorRig:
             p.encode_feedback(WheelFeedback(w, 100, 1.5, 2.0, 1, 0, 1)) for w in range(4)
         ] + list(p.encode_loc(LocPose(1.0, 2.0, 0.3, 1), LocVelocity(1.0, 0.0, 0.1, 1)))
         self.sent = [p.encode_torque(w, 1.0, True, 1) for w in range(4)] + [p.encode_sync(1)]
+        if bytes_payload:
+            for msg in self.sent:
+                msg.data = bytes(msg.data)
         self.ctl = Controller(cfg.platform, cfg.controller, Circle())
         self.inputs = closed_loop_inputs(cfg, 500)
         self.phases: list[np.ndarray] = []
@@ -292,6 +300,7 @@ def bench_cycle_floor(s: Settings) -> list[Row]:
             CycleRig("virtual", "bench-floor-1"),
             FloorRig("bench-floor-2"),
             CycleRig("virtual", "bench-floor-3", log_dir=Path(tmp)),
+            FloorRig("bench-floor-4", bytes_payload=True),
         ]
         try:
             run_interleaved(rigs, s.samples, s.warmup, s.block)
@@ -299,19 +308,33 @@ def bench_cycle_floor(s: Settings) -> list[Row]:
             for rig in rigs:
                 rig.close()
             gcd.stop()
-    cycle, floor, logged = (float(np.median(r.total_ns)) / 1e3 for r in rigs)
+    cycle, floor, logged, floor_bytes = (float(np.median(r.total_ns)) / 1e3 for r in rigs)
     slack = float(np.median(np.concatenate(rigs[2].slack))) / 1e3
     ratio = cycle / floor
-    met = "met" if ratio <= FLOOR_TARGET and cycle <= CYCLE_TARGET_US else "missed"
+    ratio_met = "met" if ratio <= FLOOR_TARGET else "missed"
+    cycle_met = "met" if cycle <= CYCLE_TARGET_US else "missed"
     note = f"{s.samples} cycles each, interleaved, load avg {load1:.2f}"
     return [
         ("floor: 6 frames in + 5 out on virtual + Controller.step", floor, "µs", note),
+        (
+            "floor, the 5 frames sent with bytes payloads",
+            floor_bytes,
+            "µs",
+            "same run; python-can's virtual deep-copies each frame sent: a bytearray "
+            "payload (as can.Message makes it) costs more than bytes (as ours are)",
+        ),
         ("CAN cycle on virtual, median (same run)", cycle, "µs", note),
         (
             "CAN cycle / floor",
             ratio,
             "x",
-            f"target ≤ {FLOOR_TARGET:g}× and ≤ {CYCLE_TARGET_US:g} µs: {met}",
+            f"target ≤ {FLOOR_TARGET:g}×: {ratio_met}; ≤ {CYCLE_TARGET_US:g} µs: {cycle_met}",
+        ),
+        (
+            "CAN cycle / floor with bytes payloads",
+            cycle / floor_bytes,
+            "x",
+            "same run: the floor the way our frames are sent",
         ),
         ("CAN cycle + frame log, median (same run)", logged, "µs", note),
         ("frame log cost in the cycle: with / without", logged / cycle, "x", "same run"),
