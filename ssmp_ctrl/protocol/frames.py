@@ -230,12 +230,19 @@ class _Codec:
         return self.message_of(self.encode_values(*(values[n] for n in self.order)))
 
     def message_of(self, data: bytes | bytearray) -> can.Message:
-        """A frame of this codec's ID carrying `data` (CAN FD with BRS for an FD message)."""
+        """A frame of this codec's ID carrying `data` (CAN FD with BRS for an FD message).
+
+        The payload stays the object given, `bytes` from the codec: `can.Message` would
+        make a `bytearray` of it, which python-can's `virtual` deep-copies at every send
+        for ~4 µs more than a `bytes` payload (the drivers' reused messages carry `bytes`
+        too). Whoever changes a payload in place makes a `bytearray` of it first."""
         fd = self.is_fd
-        return can.Message(
-            arbitration_id=self.frame_id, data=data, is_extended_id=False,
+        msg = can.Message(
+            arbitration_id=self.frame_id, dlc=len(data), is_extended_id=False,
             is_fd=fd, bitrate_switch=fd,
         )  # fmt: skip
+        msg.data = data
+        return msg
 
     def decode(self, msg: can.Message) -> Frame:
         try:
