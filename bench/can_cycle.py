@@ -239,10 +239,11 @@ class FloorRig:
     frames (6 received, 5 sent on `virtual`) plus one `Controller.step`, nothing else.
     The peer's 6 answer frames are sent untimed before each cycle.
 
-    `bytes_payload`: the 5 frames sent carry their payload as `bytes`, as the drivers'
-    and the loop's reused messages do since the codec returns `bytes`; else as
-    `can.Message` makes it, a `bytearray`. python-can's `virtual` deep-copies each frame
-    it sends, and a bytearray payload's deepcopy costs ~4 µs more than a bytes one's."""
+    `bytes_payload`: the 5 frames sent carry their payload as `bytes`, as ours do (the
+    codec returns `bytes`, kept by the drivers' reused messages and by
+    `SsmpProtocol.message_of`); else as `can.Message(data=...)` makes it, a `bytearray`
+    (the floor as issue 14 defined it). python-can's `virtual` deep-copies each frame it
+    sends, and a bytearray payload's deepcopy costs ~4 µs more than a bytes one's."""
 
     def __init__(self, channel: str, bytes_payload: bool = False):
         cfg = Config()
@@ -253,9 +254,8 @@ class FloorRig:
             p.encode_feedback(WheelFeedback(w, 100, 1.5, 2.0, 1, 0, 1)) for w in range(4)
         ] + list(p.encode_loc(LocPose(1.0, 2.0, 0.3, 1), LocVelocity(1.0, 0.0, 0.1, 1)))
         self.sent = [p.encode_torque(w, 1.0, True, 1) for w in range(4)] + [p.encode_sync(1)]
-        if bytes_payload:
-            for msg in self.sent:
-                msg.data = bytes(msg.data)
+        for msg in self.sent:
+            msg.data = bytes(msg.data) if bytes_payload else bytearray(msg.data)
         self.ctl = Controller(cfg.platform, cfg.controller, Circle())
         self.inputs = closed_loop_inputs(cfg, 500)
         self.phases: list[np.ndarray] = []
@@ -321,7 +321,8 @@ def bench_cycle_floor(s: Settings) -> list[Row]:
             floor_bytes,
             "µs",
             "same run; python-can's virtual deep-copies each frame sent: a bytearray "
-            "payload (as can.Message makes it) costs more than bytes (as ours are)",
+            "payload (as can.Message(data=...) makes it, the floor above) costs more than "
+            "bytes (as ours are)",
         ),
         ("CAN cycle on virtual, median (same run)", cycle, "µs", note),
         (
