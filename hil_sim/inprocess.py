@@ -40,9 +40,9 @@ from .node import (
     EXIT_CONTROLLER_STOPPED,
     EXIT_STOP_EVENT,
     NodeStats,
+    PlantBusGoneError,
     PlantNode,
     Pose,
-    _BusGoneError,
 )
 
 IDLE_POLL_S = 0.001  # longest sleep of a waiting `recv` (frames from periodic tasks' threads)
@@ -189,10 +189,10 @@ class SyncPlant:
             return
         try:
             while inbox:
-                m = node._recv(0.0)
+                m = node.receive(0.0)
                 if m is not None and node.lockstep_frame(m):
                     self._synced = True
-        except _BusGoneError:
+        except PlantBusGoneError:
             self._gone = True
             inbox.clear()
             node.stats.exit_reason = EXIT_BUS_ERROR

@@ -355,16 +355,16 @@ class PlantNode:
             else:
                 self.stats.frames_out += 1
 
-    def _recv(self, timeout: float) -> can.Message | None:
+    def receive(self, timeout: float) -> can.Message | None:
         """One receive; an error is a discarded frame, counted (a stray datagram on udp);
-        `_BusGoneError` after MAX_RECV_ERRORS_IN_ROW in a row."""
+        `PlantBusGoneError` after MAX_RECV_ERRORS_IN_ROW in a row."""
         try:
             msg = self.bus.recv(timeout)
         except can.CanError:
             self.stats.recv_errors += 1
             self._recv_errors_in_row += 1
             if self._recv_errors_in_row >= MAX_RECV_ERRORS_IN_ROW:
-                raise _BusGoneError from None
+                raise PlantBusGoneError from None
             return None
         self._recv_errors_in_row = 0
         return msg
@@ -404,7 +404,7 @@ class PlantNode:
             if self._gc is not None:
                 self._gc.start()
             self.stats.exit_reason = serve(stop_event, idle_timeout_s, start_timeout_s, grace_s)
-        except _BusGoneError:
+        except PlantBusGoneError:
             self.stats.exit_reason = EXIT_BUS_ERROR
         finally:
             if self._gc is not None:
@@ -445,7 +445,7 @@ class PlantNode:
                 timeout = min(timeout, last_sync + idle_timeout_s - now)
             if self.drives is not None:
                 timeout = min(timeout, self.drives.tick(now) - now)
-            msg = self._recv(max(timeout, 0.0))
+            msg = self.receive(max(timeout, 0.0))
             if msg is None:
                 continue
             if lockstep_frame(msg):
@@ -539,7 +539,7 @@ class PlantNode:
             timeout = 0.0 if remaining <= self.spin_s else min(remaining - self.spin_s, POLL_S)
             if gc_slack is not None and timeout > GC_SLACK_S:  # young generations, in slack
                 gc_slack()
-            msg = self._recv(timeout)
+            msg = self.receive(timeout)
             if msg is None:
                 continue
             frame = handle(msg)
@@ -552,7 +552,7 @@ class PlantNode:
                 last_ctrl = monotonic()
 
 
-class _BusGoneError(Exception):
+class PlantBusGoneError(Exception):
     """Receives keep failing: the plant's bus went away."""
 
 
