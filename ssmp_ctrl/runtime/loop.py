@@ -235,9 +235,7 @@ class ControlLoop:
         self.state = ControllerState.INIT
         self.stats = LoopStats()
         # where the rows go: `session` streams them to timeseries.csv (runtime/series.py)
-        self.series: TimeSeries | StreamedSeries = (
-            TimeSeries(cfg.platform.r) if series is None else series
-        )
+        self.series = TimeSeries(cfg.platform.r) if series is None else series
         self._own_ids = {c.frame_id for c in protocol.torque} | {
             protocol.sync.frame_id,
             protocol.heartbeat.frame_id,
@@ -268,6 +266,17 @@ class ControlLoop:
         self._following_start: tuple[float, float] | None = None  # (m, rad) at RUNNING
         self._feedback_timeout_s = cfg.drives.feedback_timeout_s  # the watchdogs' limits
         self._localization_timeout_s = cfg.safety.localization_timeout_s
+
+    @property
+    def series(self) -> TimeSeries | StreamedSeries:
+        """Where each RUNNING cycle's row goes (`append`); its `slack`, if it has one
+        (`StreamedSeries`: the rows' formatting), runs after the cycle's compute time."""
+        return self._series
+
+    @series.setter
+    def series(self, series: TimeSeries | StreamedSeries) -> None:
+        self._series = series
+        self._series_slack = getattr(series, "slack", None)  # looked up once, not per cycle
 
     def read_ids(self) -> frozenset[int] | None:
         """The IDs the loop reads: the driver's (`MotorDriver.read_ids`), LocPose,
@@ -732,9 +741,8 @@ class ControlLoop:
             stamps.append(time.perf_counter_ns())
         if self.log is not None:
             self.log.write_cycle(end)  # in the slack: after the compute time is taken
-        series_slack = getattr(self.series, "slack", None)  # StreamedSeries: format the row
-        if series_slack is not None:
-            series_slack()
+        if self._series_slack is not None:  # StreamedSeries: format the row
+            self._series_slack()
         self.gc.slack()
         self.stats.cycles += 1
         self.stats.frames_out = self.tap.sent
