@@ -142,6 +142,45 @@ def _lockstep_run(cfg: Config, duration: float, in_process: bool) -> tuple[float
     return wall, summary
 
 
+def _lockstep_split(cfg: Config, duration: float) -> tuple[float, dict[str, float]]:
+    """One more in-process lockstep run with three of its parts timed per call (with the
+    timers' overhead, so its cycle is slower than the untimed runs'): the plant's serving
+    of the controller's frames (`SyncPlant.serve`: decode, RK4 step, answer), the frame
+    log's formatting (`FrameLog.write_cycle`) and the time-series rows' formatting
+    (`StreamedSeries.slack`). Wall µs a cycle, and each part's µs a cycle."""
+    from hil_sim.inprocess import SyncPlant
+    from ssmp_ctrl.runtime.framelog import FrameLog
+    from ssmp_ctrl.runtime.series import StreamedSeries
+
+    parts = {
+        "plant": (SyncPlant, "serve"),
+        "frame log": (FrameLog, "write_cycle"),
+        "series": (StreamedSeries, "slack"),
+    }
+    spent = dict.fromkeys(parts, 0)
+    originals = {part: getattr(cls, name) for part, (cls, name) in parts.items()}
+
+    def timed(part: str, f):
+        def call(*args, **kwargs):
+            t0 = time.perf_counter_ns()
+            try:
+                return f(*args, **kwargs)
+            finally:
+                spent[part] += time.perf_counter_ns() - t0
+
+        return call
+
+    for part, (cls, name) in parts.items():
+        setattr(cls, name, timed(part, originals[part]))
+    try:
+        wall, summary = _lockstep_run(cfg, duration, True)
+    finally:
+        for part, (cls, name) in parts.items():
+            setattr(cls, name, originals[part])
+    cycles = summary["loop"]["cycles"]
+    return wall / cycles * 1e6, {k: v / cycles / 1e3 for k, v in spent.items()}
+
+
 def bench_lockstep_sil(s: Settings) -> list[Row]:
     """Lockstep SIL on `virtual` (`run_controller` + the plant, as `ssmp sil --bus virtual
     --lockstep`): simulated s per wall s of the run itself, on the in-process bus (the
@@ -155,6 +194,7 @@ def bench_lockstep_sil(s: Settings) -> list[Row]:
     for in_process in (False, True, False, True):
         wall, summaries[in_process] = _lockstep_run(cfg, duration, in_process)
         walls[in_process].append(wall)
+    split_us, part_us = _lockstep_split(cfg, duration)
     load1 = os.getloadavg()[0]
     best = {k: min(v) for k, v in walls.items()}
     factor, threaded = duration / best[True], duration / best[False]
@@ -184,6 +224,15 @@ def bench_lockstep_sil(s: Settings) -> list[Row]:
             best[False] / best[True],
             "x",
             "same run, alternating, best of two each",
+        ),
+        (
+            "lockstep SIL: a cycle with its parts timed",
+            split_us,
+            "µs",
+            "one more in-process run, the timers' overhead in it; of it (µs a cycle): "
+            + ", ".join(f"{k} {v:.1f}" for k, v in part_us.items())
+            + f", the controller's cycle the rest ({split_us - sum(part_us.values()):.1f}); "
+            f"15× is {1e6 / cfg.controller.rate_hz / LOCKSTEP_TARGET:.0f} µs a cycle",
         ),
         (
             "lockstep SIL: GC pauses while running",
