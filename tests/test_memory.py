@@ -113,6 +113,26 @@ def test_streamed_series_is_the_in_memory_one(tmp_path: Path, small_chunks: None
         assert streamed.stride > 1
 
 
+def test_streamed_rows_are_the_csv_writer_bytes_for_any_double(tmp_path: Path) -> None:
+    """The streamed rows are formatted with one `%` operation, not csv.writer: the same
+    bytes as `TimeSeries.write_csv` (csv.writer) for the doubles repr spells differently
+    (signed zero, NaN, infinities, subnormals, exponents, integral values)."""
+    special = [-0.0, 0.0, math.nan, math.inf, -math.inf, 5e-324, 1e-300, 1e150,
+               -3.0, 2.0**53, 0.1, 1 / 3]  # fmt: skip
+    rows = _rows(len(special))
+    for (_, m, out), value in zip(rows, special, strict=True):
+        m.x = value
+        out.tau = (value, -value, value, value)
+    ts, streamed = TimeSeries(P.r), StreamedSeries(tmp_path / "timeseries.csv", P, DT)
+    for row in rows:
+        ts.append(*row)
+        streamed.append(*row)
+        streamed.slack()
+    streamed.close()
+    ts.write_csv(tmp_path / "in-memory.csv")
+    assert (tmp_path / "timeseries.csv").read_bytes() == (tmp_path / "in-memory.csv").read_bytes()
+
+
 @pytest.mark.parametrize("slack", [True, False])
 def test_rows_reach_the_file_as_the_run_goes(
     tmp_path: Path, small_chunks: None, slack: bool

@@ -40,8 +40,9 @@ class StreamedSeries:
         self.figures = RunningFigures(platform, dt_s)
         self._chunk = TimeSeries(platform.r)
         self._fh = path.open("w", newline="")
-        self._csv = csv.writer(self._fh)
-        self._csv.writerow(COLUMNS)
+        csv.writer(self._fh).writerow(COLUMNS)
+        # a row as csv.writer writes doubles (repr, "\r\n"), formatted in one operation
+        self._row_format = ",".join(["%r"] * len(COLUMNS)) + "\r\n"
         self._n = 0  # rows appended (the file has them once `slack` or `flush` ran)
         self._formatted = 0  # rows of `_chunk` formatted into the file's buffer
         self._kept = np.empty((KEPT_ROWS, len(COLUMNS)))
@@ -66,9 +67,9 @@ class StreamedSeries:
         full chunk into the summary and the figures' series (vectorized: ~0.1 ms a chunk)."""
         data, k, n = self._chunk.data, len(COLUMNS), len(self._chunk)
         if self._formatted < n:
-            write = self._csv.writerow
+            write, row = self._fh.write, self._row_format
             for i in range(self._formatted * k, n * k, k):
-                write(data[i : i + k])
+                write(row % tuple(data[i : i + k]))
             self._formatted = n
         if n >= CHUNK_ROWS:
             self._add_chunk()
