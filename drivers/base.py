@@ -104,6 +104,13 @@ class MotorDriver(ABC):
     def faults(self) -> list[DriveFaultReport]:
         return [DriveFaultReport(i, w.fault) for i, w in enumerate(self.wheels) if w.fault]
 
+    def first_fault(self) -> DriveFaultReport | None:
+        """The first of `faults()` without building the list (the loop asks every cycle)."""
+        for i, w in enumerate(self.wheels):
+            if w.fault:
+                return DriveFaultReport(i, w.fault)
+        return None
+
 
 @dataclass
 class NodeReport:

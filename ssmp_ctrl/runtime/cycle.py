@@ -92,10 +92,11 @@ class ControlCycle:
         self.sim_step = -1  # lockstep: the last SSMP_Sync cycle the plant finished answering
         # the halves of a localization sample: (x, y, phi, counter), (v, v_lat, omega, counter)
         self._halves: list[tuple | None] = [None, None]
-        # received ID → its reader, one look-up per frame: the driver's IDs straight to
-        # `driver.handle`, LocPose and LocVelocity straight to their compiled decoders;
-        # every other frame (and any frame while the driver reads all IDs) `_read_drive`,
-        # which hands it to the protocol's decoder if the driver does not take it
+        # received ID → its reader, one look-up per frame: the driver's IDs to
+        # `_read_drive` (`driver.handle`), LocPose and LocVelocity straight to their
+        # compiled decoders; every other frame (and any frame while the driver reads all
+        # IDs) to `_read_drive` too, which hands it to the protocol's decoder if the
+        # driver does not take it
         self._readers: dict[int, Callable[[can.Message, float], None]] = {}
         self._read_drive = self._drive_reader()
         ids = driver.read_ids()

@@ -627,9 +627,9 @@ class ControlLoop:
             for wheel, why in rejections:
                 self._event("discarded", wheel + 1, why)
             rejections.clear()
-        for i, w in enumerate(driver.wheels):  # as `MotorDriver.faults`, without the list
-            if w.fault:
-                return _fault(StopReason.DRIVE_FAULT, f"{self._wheel(i)}: {w.fault}", i)
+        f = driver.first_fault()
+        if f is not None:
+            return _fault(StopReason.DRIVE_FAULT, f"{self._wheel(f.wheel)}: {f.reason}", f.wheel)
         limit = self._feedback_timeout_s
         oldest = now
         for i, w in enumerate(driver.wheels):

@@ -63,7 +63,7 @@ class StreamedSeries:
 
     def slack(self) -> None:
         """The work after the cycle: the rows appended since the last call formatted into
-        the file's buffer (~20 µs a row; written out by the buffer 8 KiB at a time), and a
+        the file's buffer (21–26 µs a row here; written out by the buffer 8 KiB at a time), and a
         full chunk into the summary and the figures' series (vectorized: ~0.1 ms a chunk)."""
         data, k, n = self._chunk.data, len(COLUMNS), len(self._chunk)
         if self._formatted < n:
